@@ -1,0 +1,3 @@
+from e3flow.cli import main
+
+raise SystemExit(main())
