@@ -1,0 +1,44 @@
+"""Image-point fusion on the type-0 channels: the Feature Enhancement Module (FEM) and its ablations.
+
+``fem``:  f0 <- Proj(g * Attn(f0, tokens) + (1 - g) * f0), g = sigmoid(W [attn; f0]) (the paper's Eq. for
+          f_fused); ``cat``: f0 <- Proj([f0; pooled image]); ``none``: point cloud only. In every mode the
+          type >= 1 channels pass through untouched (the very same tensor values), so equivariance is kept.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+FUSION_MODES = ("fem", "cat", "none")
+
+
+class Fusion(nn.Module):
+    def __init__(self, mode: str, channels: int, image_dim: int, heads: int = 4):
+        super().__init__()
+        if mode not in FUSION_MODES:
+            raise ValueError(f"fusion mode must be one of {FUSION_MODES}, got {mode!r}")
+        self.mode = mode
+        if mode == "fem":
+            self.attn = nn.MultiheadAttention(channels, heads, kdim=image_dim, vdim=image_dim, batch_first=True)
+            self.gate = nn.Linear(2 * channels, channels)
+            self.proj = nn.Linear(channels, channels)
+        elif mode == "cat":
+            self.proj = nn.Linear(channels + image_dim, channels)
+
+    @property
+    def uses_image(self) -> bool:
+        return self.mode != "none"
+
+    def forward(self, x: torch.Tensor, tokens: torch.Tensor | None, pooled: torch.Tensor | None) -> torch.Tensor:
+        """x (B, n, C) irreps point features; tokens (B, L, image_dim); pooled (B, image_dim) -> (B, n, C)."""
+        if self.mode == "none":
+            return x
+        f0 = x[:, 0]
+        if self.mode == "fem":
+            a = self.attn(f0.unsqueeze(1), tokens, tokens, need_weights=False)[0].squeeze(1)
+            g = torch.sigmoid(self.gate(torch.cat([a, f0], dim=-1)))
+            f0 = self.proj(g * a + (1 - g) * f0)
+        else:
+            f0 = self.proj(torch.cat([f0, pooled], dim=-1))
+        return torch.cat([f0.unsqueeze(1), x[:, 1:]], dim=1)

@@ -1,0 +1,177 @@
+"""Irreps features of degree 0..lmax in e3nn's real basis, and the exactly equivariant layers built on them.
+
+A feature tensor has shape ``(..., (lmax+1)^2, C)``: C channels, each a list of real spherical-harmonic
+coefficients laid out l-major, ``[l=0 | l=1 (3) | l=2 (5)]`` for lmax 2, m = -l..l inside each block. This is
+e3nn's basis: the l=1 block is (x, y, z), so it rotates by R itself, and block l rotates by
+``o3.Irrep(l, (-1)**l).D_from_matrix(R)``. Channels come last so every layer is a plain matmul.
+
+Every layer here commutes with rotations exactly (to float round-off): linear maps act per degree with weights
+that do not depend on m (Schur's lemma), nonlinearities only ever multiply l>0 blocks by invariant scalars.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from e3nn import o3
+from torch import nn
+
+
+def num_coefficients(lmax: int) -> int:
+    return (lmax + 1) ** 2
+
+
+def degree_slice(l: int) -> slice:
+    """Coefficients of degree l in the l-major layout."""
+    return slice(l * l, (l + 1) * (l + 1))
+
+
+def wigner_D(lmax: int, R: torch.Tensor) -> torch.Tensor:
+    """Block-diagonal Wigner-D matrices of rotations R (..., 3, 3) -> (..., (lmax+1)^2, (lmax+1)^2)."""
+    n = num_coefficients(lmax)
+    D = R.new_zeros(*R.shape[:-2], n, n)
+    for l in range(lmax + 1):
+        s = degree_slice(l)
+        D[..., s, s] = o3.Irrep(l, (-1) ** l).D_from_matrix(R)
+    return D
+
+
+def edge_frame_rotation(vec: torch.Tensor) -> torch.Tensor:
+    """A rotation matrix (..., 3, 3) that takes the +y axis onto the direction of each nonzero ``vec`` (..., 3).
+
+    The roll about the edge is arbitrary (a fixed helper axis); layers applied in the edge frame commute with
+    rolls about y, so results do not depend on it.
+    """
+    u = vec / vec.norm(dim=-1, keepdim=True)
+    ex = torch.zeros_like(u)
+    ex[..., 0] = 1.0
+    ez = torch.zeros_like(u)
+    ez[..., 2] = 1.0
+    helper = torch.where(u[..., :1].abs() < 0.9, ex, ez)
+    x = helper - (helper * u).sum(-1, keepdim=True) * u
+    x = x / x.norm(dim=-1, keepdim=True)
+    z = torch.linalg.cross(x, u)
+    return torch.stack([x, u, z], dim=-1)
+
+
+_CG_CACHE: dict = {}
+
+
+def _symmetric_traceless_basis(dtype, device) -> torch.Tensor:
+    """e3nn's (1 x 1 -> 2) Clebsch-Gordan tensor as an isometry (9, 5): (R x R) Q = Q D2(R)."""
+    key = (dtype, device)
+    if key not in _CG_CACHE:
+        q = o3.wigner_3j(1, 1, 2, dtype=torch.float64).reshape(9, 5)
+        q = q / q[:, 0].norm()
+        _CG_CACHE[key] = q.to(dtype=dtype, device=device)
+    return _CG_CACHE[key]
+
+
+def wigner_blocks(R: torch.Tensor, lmax: int) -> list[torch.Tensor]:
+    """Wigner-D blocks [D_1, ..., D_lmax] of rotations R (..., 3, 3), without matrix exponentials.
+
+    D_1 = R in e3nn's basis; D_2 = Q^T (R x R) Q with Q the Clebsch-Gordan isometry. Exactly e3nn's matrices.
+    """
+    if lmax > 2:
+        raise NotImplementedError("closed-form Wigner blocks are implemented up to lmax = 2")
+    blocks = [R]
+    if lmax >= 2:
+        q = _symmetric_traceless_basis(R.dtype, R.device).reshape(3, 3, 5)
+        blocks.append(torch.einsum("aci,...ab,...cd,bdj->...ij", q, R, R, q))
+    return blocks
+
+
+def rotate(x: torch.Tensor, blocks: list[torch.Tensor], inverse: bool = False) -> torch.Tensor:
+    """Apply D (or D^T) per degree to x (..., (lmax+1)^2, C); ``blocks`` from :func:`wigner_blocks`."""
+    out = [x[..., :1, :]]
+    for l, D in enumerate(blocks, start=1):
+        out.append((D.transpose(-1, -2) if inverse else D) @ x[..., degree_slice(l), :])
+    return torch.cat(out, dim=-2)
+
+
+class DegreeLinear(nn.Module):
+    """Equivariant linear map: one (C_in, C_out) weight per degree, shared by all m; bias on l=0 only."""
+
+    def __init__(self, lmax: int, c_in: int, c_out: int, bias: bool = True):
+        super().__init__()
+        self.lmax, self.c_in, self.c_out = lmax, c_in, c_out
+        self.weight = nn.Parameter(torch.randn(lmax + 1, c_in, c_out) / math.sqrt(c_in))
+        self.bias = nn.Parameter(torch.zeros(c_out)) if bias else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., (lmax+1)^2, C_in) -> (..., (lmax+1)^2, C_out)."""
+        out = [x[..., degree_slice(l), :] @ self.weight[l] for l in range(self.lmax + 1)]
+        if self.bias is not None:
+            out[0] = out[0] + self.bias
+        return torch.cat(out, dim=-2)
+
+
+def degree_norms(x: torch.Tensor, lmax: int, eps: float = 1e-12) -> torch.Tensor:
+    """Invariants of x (..., (lmax+1)^2, C): [x_0, |x_1|, ..., |x_lmax|] -> (..., (lmax+1) * C).
+
+    A smooth norm sqrt(|x|^2 + eps) keeps gradients finite at zero.
+    """
+    inv = [x[..., 0, :]]
+    for l in range(1, lmax + 1):
+        inv.append(torch.sqrt(x[..., degree_slice(l), :].pow(2).sum(-2) + eps))
+    return torch.cat(inv, dim=-1)
+
+
+class GateActivation(nn.Module):
+    """Exactly equivariant nonlinearity that also carries l>=1 information into l=0.
+
+    From the invariants [x_0, |x_1|, |x_2|] (a linear map of them mixes norms of channel combinations, i.e.
+    dot products) it makes new scalars, SiLU(s) for l=0, and one sigmoid gate per channel and degree that
+    scales the l>=1 blocks. No S2 grid, so no discretisation error.
+    """
+
+    def __init__(self, lmax: int, channels: int):
+        super().__init__()
+        self.lmax, self.channels = lmax, channels
+        self.mix = nn.Linear((lmax + 1) * channels, (lmax + 1) * channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., (lmax+1)^2, C) -> same shape."""
+        s = self.mix(degree_norms(x, self.lmax)).unflatten(-1, (self.lmax + 1, self.channels))
+        out = [nn.functional.silu(s[..., 0, :]).unsqueeze(-2)]
+        for l in range(1, self.lmax + 1):
+            out.append(x[..., degree_slice(l), :] * torch.sigmoid(s[..., l, :]).unsqueeze(-2))
+        return torch.cat(out, dim=-2)
+
+
+class EquivariantLayerNorm(nn.Module):
+    """Per-token norm: LayerNorm on l=0; each l>=1 block divided by its RMS over channels and m.
+
+    Scales are per channel and degree (shared by all m), so the norm commutes with rotations.
+    """
+
+    def __init__(self, lmax: int, channels: int, eps: float = 1e-6):
+        super().__init__()
+        self.lmax, self.eps = lmax, eps
+        self.scale = nn.Parameter(torch.ones(lmax + 1, channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x0 = x[..., 0, :]
+        x0 = (x0 - x0.mean(-1, keepdim=True)) / torch.sqrt(x0.var(-1, unbiased=False, keepdim=True) + self.eps)
+        out = [(x0 * self.scale[0] + self.bias).unsqueeze(-2)]
+        for l in range(1, self.lmax + 1):
+            xl = x[..., degree_slice(l), :]
+            rms = torch.sqrt(xl.pow(2).mean(dim=(-2, -1), keepdim=True) + self.eps)
+            out.append(xl / rms * self.scale[l])
+        return torch.cat(out, dim=-2)
+
+
+class EquivariantFFN(nn.Module):
+    """Pre-norm residual feed-forward block: x + Linear(Gate(Linear(Norm(x))))."""
+
+    def __init__(self, lmax: int, channels: int, hidden: int):
+        super().__init__()
+        self.norm = EquivariantLayerNorm(lmax, channels)
+        self.up = DegreeLinear(lmax, channels, hidden)
+        self.act = GateActivation(lmax, hidden)
+        self.down = DegreeLinear(lmax, hidden, channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.down(self.act(self.up(self.norm(x))))

@@ -1,0 +1,225 @@
+"""EquiformerV2-style point-cloud encoder: equivariant graph attention with SO(2) convolutions in edge frames.
+
+Five levels over a farthest-point-sampling + k-nearest-neighbour hierarchy (1024 -> 512 -> 256 -> 128 -> 64
+points by default), then attention pooling of the last level into one global node at the origin, which is
+the current gripper position after centring. Messages follow eSCN: rotate both end features into the edge
+frame (edge along +y), apply an SO(2)-equivariant linear map there (per |m|, mixing degrees l >= m), gate it,
+rotate back. Everything is plain torch (no torch_cluster / torch_scatter) and deterministic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from e3flow.model.irreps import (
+    DegreeLinear,
+    EquivariantFFN,
+    EquivariantLayerNorm,
+    edge_frame_rotation,
+    rotate,
+    wigner_blocks,
+    num_coefficients,
+)
+
+
+def farthest_point_sampling(pos: torch.Tensor, m: int, start: torch.Tensor | None = None) -> torch.Tensor:
+    """Indices of m farthest-point samples of pos (B, N, 3) -> (B, m); deterministic.
+
+    It starts from ``start`` (B,) or, by default, from the point farthest from the origin (the gripper), so the
+    samples do not depend on the order of the points nor on a rotation of the cloud about the origin.
+    """
+    B, N, _ = pos.shape
+    if m >= N:
+        return torch.arange(N, device=pos.device).expand(B, N)
+    idx = pos.new_zeros(B, m, dtype=torch.long)
+    cur = pos.norm(dim=-1).argmax(-1) if start is None else start
+    dist = torch.full((B, N), float("inf"), dtype=pos.dtype, device=pos.device)
+    batch = torch.arange(B, device=pos.device)
+    for i in range(m):
+        idx[:, i] = cur
+        d = (pos - pos[batch, cur].unsqueeze(1)).pow(2).sum(-1)
+        dist = torch.minimum(dist, d)
+        cur = dist.argmax(-1)
+    return idx
+
+
+def knn(query: torch.Tensor, pos: torch.Tensor, k: int, exclude_self: torch.Tensor | None = None) -> torch.Tensor:
+    """Indices (B, M, k) of the k nearest points of pos (B, N, 3) to each query (B, M, 3).
+
+    ``exclude_self`` (B, M) names each query's own index in pos, which is never its own neighbour.
+    """
+    d = torch.cdist(query, pos)
+    if exclude_self is not None:
+        d = d.scatter(-1, exclude_self.unsqueeze(-1), float("inf"))
+    k = min(k, pos.shape[1] - (exclude_self is not None))
+    return d.topk(k, dim=-1, largest=False).indices
+
+
+def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, N, *F) at idx (B, *I) -> (B, *I, *F)."""
+    B = x.shape[0]
+    flat = idx.reshape(B, -1)
+    out = x[torch.arange(B, device=x.device).unsqueeze(-1), flat]
+    return out.reshape(*idx.shape, *x.shape[2:])
+
+
+class SO2Linear(nn.Module):
+    """Linear map in the edge frame that commutes with rotations about the edge (+y) axis (eSCN).
+
+    For each order m, the components m and -m of every degree l >= m form a 2D vector that an edge roll by phi
+    rotates by m*phi. The commuting maps are [[A, B], [-B, A]] on (x_{-m}, x_m), mixing channels and degrees;
+    the m = 0 components are invariants and get a general linear map with bias.
+    """
+
+    def __init__(self, lmax: int, c_in: int, c_out: int):
+        super().__init__()
+        self.lmax, self.c_in, self.c_out = lmax, c_in, c_out
+        n0 = lmax + 1
+        self.linear0 = nn.Linear(n0 * c_in, n0 * c_out)
+        self.weights = nn.ParameterList()
+        for m in range(1, lmax + 1):
+            nl = lmax + 1 - m  # degrees that have order m
+            self.weights.append(nn.Parameter(torch.randn(nl * c_in, 2 * nl * c_out) / math.sqrt(2 * nl * c_in)))
+        # coefficient index of (l, m) in the l-major layout is l*l + l + m
+        self._idx = {m: [l * l + l + m for l in range(abs(m), lmax + 1)] for m in range(-lmax, lmax + 1)}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (..., (lmax+1)^2, C_in) in the edge frame -> (..., (lmax+1)^2, C_out)."""
+        lead = x.shape[:-2]
+        out = x.new_zeros(*lead, num_coefficients(self.lmax), self.c_out)
+        out[..., self._idx[0], :] = self.linear0(x[..., self._idx[0], :].flatten(-2)).unflatten(-1, (-1, self.c_out))
+        for m, w in zip(range(1, self.lmax + 1), self.weights):
+            neg = x[..., self._idx[-m], :].flatten(-2)
+            pos = x[..., self._idx[m], :].flatten(-2)
+            a_neg, b_neg = (neg @ w).chunk(2, dim=-1)
+            a_pos, b_pos = (pos @ w).chunk(2, dim=-1)
+            out[..., self._idx[-m], :] = (a_neg + b_pos).unflatten(-1, (-1, self.c_out))
+            out[..., self._idx[m], :] = (a_pos - b_neg).unflatten(-1, (-1, self.c_out))
+        return out
+
+
+class GaussianBasis(nn.Module):
+    """Distance -> Gaussian radial basis on [0, cutoff]."""
+
+    def __init__(self, num: int, cutoff: float):
+        super().__init__()
+        self.register_buffer("centres", torch.linspace(0.0, cutoff, num), persistent=False)
+        self.width = cutoff / (num - 1)
+
+    def forward(self, d: torch.Tensor) -> torch.Tensor:
+        return torch.exp(-0.5 * ((d.unsqueeze(-1) - self.centres) / self.width) ** 2)
+
+
+class EdgeAttention(nn.Module):
+    """Equivariant graph attention from source nodes to destination nodes over a dense (M, k) neighbour list."""
+
+    def __init__(self, lmax: int, c_src: int, c_dst: int, hidden: int, heads: int, radial_basis: int, cutoff: float):
+        super().__init__()
+        if hidden % heads:
+            raise ValueError(f"{hidden} hidden channels do not split into {heads} attention heads")
+        self.lmax, self.hidden, self.heads = lmax, hidden, heads
+        c_cat = c_src + c_dst
+        self.radial = nn.Sequential(GaussianBasis(radial_basis, cutoff), nn.Linear(radial_basis, 64), nn.SiLU(),
+                                    nn.Linear(64, c_cat))
+        self.so2 = SO2Linear(lmax, c_cat, hidden)
+        # from the invariant m = 0 part: attention logits per head, and a gate per channel and degree
+        self.scalars = nn.Linear((lmax + 1) * hidden, heads + (lmax + 1) * hidden)
+        self.c_dst = c_dst
+
+    def forward(self, x_src: torch.Tensor, x_dst: torch.Tensor | None, vec: torch.Tensor) -> torch.Tensor:
+        """x_src (B, M, k, n, C_src) gathered per edge, x_dst (B, M, n, C_dst) or None, vec (B, M, k, 3) = src - dst.
+
+        Returns the aggregated messages (B, M, n, hidden).
+        """
+        B, M, k, n, _ = x_src.shape
+        length = vec.norm(dim=-1)
+        valid = length > 1e-9  # coincident points have no direction; such edges carry no message
+        safe_vec = torch.where(valid.unsqueeze(-1), vec, torch.ones_like(vec))
+        D = wigner_blocks(edge_frame_rotation(safe_vec), self.lmax)  # takes +y onto the edge
+        feats = [x_src]
+        if self.c_dst:
+            feats.append(x_dst.unsqueeze(2).expand(B, M, k, n, x_dst.shape[-1]))
+        h = torch.cat(feats, dim=-1)
+        h = rotate(h, D, inverse=True)  # into the edge frame
+        h = h * self.radial(length).unsqueeze(-2)
+        h = self.so2(h)
+        s = self.scalars(h[..., [l * l + l for l in range(self.lmax + 1)], :].flatten(-2))
+        logits, gates = s[..., : self.heads], s[..., self.heads :].unflatten(-1, (self.lmax + 1, self.hidden))
+        parts = [nn.functional.silu(h[..., :1, :])]
+        for l in range(1, self.lmax + 1):
+            parts.append(h[..., l * l : (l + 1) * (l + 1), :] * torch.sigmoid(gates[..., l, :]).unsqueeze(-2))
+        h = rotate(torch.cat(parts, dim=-2), D)  # back to the world frame
+        logits = logits.masked_fill(~valid.unsqueeze(-1), -1e9)
+        attn = torch.softmax(logits, dim=2) * valid.unsqueeze(-1)  # (B, M, k, heads)
+        h = h.unflatten(-1, (self.heads, self.hidden // self.heads)) * attn[..., None, :, None]
+        return h.sum(2).flatten(-2)
+
+
+class GraphAttentionLevel(nn.Module):
+    """One level: sample destinations, attend from their k nearest sources, residual FFN."""
+
+    def __init__(self, lmax: int, c_in: int, c_out: int, num_points: int | None, k: int, heads: int,
+                 radial_basis: int, cutoff: float):
+        super().__init__()
+        self.num_points, self.k = num_points, k  # num_points None: pool everything into one node at the origin
+        self.norm = EquivariantLayerNorm(lmax, c_in)
+        pooled = num_points is None
+        self.attn = EdgeAttention(lmax, c_in, 0 if pooled else c_in, c_out, heads, radial_basis, cutoff)
+        self.out = DegreeLinear(lmax, c_out, c_out)
+        self.skip = None if pooled else DegreeLinear(lmax, c_in, c_out, bias=False)
+        self.ffn = EquivariantFFN(lmax, c_out, 2 * c_out)
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, N, n, C_in), pos (B, N, 3) -> x (B, M, n, C_out), pos (B, M, 3)."""
+        xn = self.norm(x)
+        if self.num_points is None:
+            dst_pos = pos.new_zeros(pos.shape[0], 1, 3)
+            nbr = torch.arange(pos.shape[1], device=pos.device).expand(pos.shape[0], 1, -1)
+            x_dst = None
+        else:
+            sel = farthest_point_sampling(pos, self.num_points)
+            dst_pos = gather_points(pos, sel)
+            nbr = knn(dst_pos, pos, self.k, exclude_self=sel)
+            x_dst = gather_points(xn, sel)
+        vec = gather_points(pos, nbr) - dst_pos.unsqueeze(2)
+        h = self.out(self.attn(gather_points(xn, nbr), x_dst, vec))
+        if self.skip is not None:
+            h = h + self.skip(gather_points(x, sel))
+        return self.ffn(h), dst_pos
+
+
+class PointCloudEncoder(nn.Module):
+    """Point cloud (+ optional colour) around the gripper -> one global irreps feature.
+
+    Colour is the only type-0 input (a constant when the cloud has none); geometry enters through edge vectors.
+    """
+
+    def __init__(self, lmax: int = 2, channels=(16, 32, 64, 128, 256), points=(1024, 512, 256, 128, 64),
+                 out_channels: int = 128, k: int = 16, heads: int = 4, radial_basis: int = 128, cutoff: float = 2.0):
+        super().__init__()
+        assert len(channels) == len(points), "one channel width per level"
+        self.lmax, self.out_channels = lmax, out_channels
+        self.colour = nn.Linear(3, channels[0])
+        self.no_colour = nn.Parameter(torch.randn(channels[0]))
+        c_in = [channels[0], *channels[:-1]]
+        self.levels = nn.ModuleList(
+            GraphAttentionLevel(lmax, ci, co, m, k, heads, radial_basis, cutoff) for ci, co, m in zip(c_in, channels, points)
+        )
+        self.pool = GraphAttentionLevel(lmax, channels[-1], out_channels, None, k, heads, radial_basis, 4 * cutoff)
+
+    def forward(self, cloud: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+        """cloud (B, N, 3 or 6): xyz (+ rgb), center (B, 3): the gripper -> (B, (lmax+1)^2, out_channels)."""
+        if cloud.shape[-1] not in (3, 6):
+            raise ValueError(f"point cloud must have 3 (xyz) or 6 (xyz+rgb) columns, got shape {tuple(cloud.shape)}")
+        pos = cloud[..., :3] - center.unsqueeze(1)
+        B, N, _ = pos.shape
+        scalar = self.colour(cloud[..., 3:]) if cloud.shape[-1] == 6 else self.no_colour.expand(B, N, -1)
+        x = pos.new_zeros(B, N, num_coefficients(self.lmax), scalar.shape[-1])
+        x[..., 0, :] = scalar
+        for level in self.levels:
+            x, pos = level(x, pos)
+        x, _ = self.pool(x, pos)
+        return x[:, 0]

@@ -1,0 +1,167 @@
+"""Spherical Denoising Temporal U-Net (SDTU): a 1D U-Net over the action sequence, equivariant per degree.
+
+Shapes: sequences are (B, T, (lmax+1)^2, C), channels last. Temporal convolutions have one weight per degree
+(independent of m, Schur's lemma), conditioning is EFiLM, nonlinearities are exact gates (irreps.py) whose
+invariant mixing carries l >= 1 information into l = 0, so the gripper output sees the trajectory's geometry.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from e3flow.model.irreps import DegreeLinear, EquivariantLayerNorm, GateActivation, degree_slice, num_coefficients
+
+
+class DegreeConv1d(nn.Module):
+    """Temporal convolution, weight (lmax+1, k * C_in, C_out) shared by all m of a degree; bias on l=0 only.
+
+    Implemented as unfold + one matmul per degree (all m and time steps in one GEMM).
+    """
+
+    def __init__(self, lmax: int, c_in: int, c_out: int, kernel: int, stride: int = 1):
+        super().__init__()
+        assert kernel % 2 == 1, "odd kernels keep the sequence centred"
+        self.lmax, self.kernel, self.stride = lmax, kernel, stride
+        self.weight = nn.Parameter(torch.randn(lmax + 1, kernel * c_in, c_out) / math.sqrt(kernel * c_in))
+        self.bias = nn.Parameter(torch.zeros(c_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, T, n, C_in) -> (B, ceil(T / stride), n, C_out); zero padding in time."""
+        p = self.kernel // 2
+        x = nn.functional.pad(x, (0, 0, 0, 0, p, p))
+        win = x.unfold(1, self.kernel, self.stride)  # (B, T', n, C_in, k)
+        win = win.transpose(-1, -2).flatten(-2)  # (B, T', n, k * C_in)
+        out = [win[:, :, degree_slice(l)] @ self.weight[l] for l in range(self.lmax + 1)]
+        out[0] = out[0] + self.bias
+        return torch.cat(out, dim=2)
+
+
+class EFiLM(nn.Module):
+    """Equivariant FiLM from a global irreps condition.
+
+    l = 0: gamma * h + beta (keeps the sign of h). l >= 1: (gamma_l . h_l) h_l / |h_l| + beta_l, the paper's
+    formula, with gamma_l, beta_l produced from the condition by an equivariant per-degree linear map.
+    """
+
+    def __init__(self, lmax: int, c_cond: int, channels: int, eps: float = 1e-6):
+        super().__init__()
+        self.lmax, self.channels, self.eps = lmax, channels, eps
+        self.linear = DegreeLinear(lmax, c_cond, 2 * channels)
+
+    def forward(self, h: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """h (B, T, n, C), cond (B, n, C_cond) -> (B, T, n, C)."""
+        gamma, beta = self.linear(cond).unsqueeze(1).chunk(2, dim=-1)
+        out = [gamma[:, :, :1] * h[:, :, :1] + beta[:, :, :1]]
+        for l in range(1, self.lmax + 1):
+            s = degree_slice(l)
+            hl = h[:, :, s]
+            dot = (gamma[:, :, s] * hl).sum(2, keepdim=True)
+            norm = torch.sqrt(hl.pow(2).sum(2, keepdim=True) + self.eps)
+            out.append(dot * hl / norm + beta[:, :, s])
+        return torch.cat(out, dim=2)
+
+
+class ConvBlock(nn.Module):
+    """DegreeConv1d -> EquivariantLayerNorm -> GateActivation (Diffusion Policy's Conv1d-GroupNorm-Mish)."""
+
+    def __init__(self, lmax: int, c_in: int, c_out: int, kernel: int):
+        super().__init__()
+        self.conv = DegreeConv1d(lmax, c_in, c_out, kernel)
+        self.norm = EquivariantLayerNorm(lmax, c_out)
+        self.act = GateActivation(lmax, c_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.act(self.norm(self.conv(x)))
+
+
+class ResidualBlock(nn.Module):
+    """ConvBlock -> EFiLM(cond) -> ConvBlock, plus a 1x1 per-degree projection of the input."""
+
+    def __init__(self, lmax: int, c_in: int, c_out: int, c_cond: int, kernel: int):
+        super().__init__()
+        self.block1 = ConvBlock(lmax, c_in, c_out, kernel)
+        self.film = EFiLM(lmax, c_cond, c_out)
+        self.block2 = ConvBlock(lmax, c_out, c_out, kernel)
+        self.skip = DegreeLinear(lmax, c_in, c_out) if c_in != c_out else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return self.block2(self.film(self.block1(x), cond)) + self.skip(x)
+
+
+class TimeEmbedding(nn.Module):
+    """Continuous times t in [0, 1], (B, n_times) -> invariant features (B, dim); sinusoidal + MLP.
+
+    Diffusion steps k enter as t = k / num_train_timesteps; MeanFlow-style methods pass two times (r, t).
+    """
+
+    def __init__(self, dim: int, n_times: int = 1, frequencies: int = 32):
+        super().__init__()
+        self.register_buffer("freqs", torch.exp(torch.linspace(0, math.log(1000.0), frequencies)), persistent=False)
+        self.mlp = nn.Sequential(nn.Linear(2 * frequencies * n_times, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.n_times = n_times
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        if t.dim() == 1:
+            t = t.unsqueeze(-1)
+        if t.shape[-1] != self.n_times:
+            raise ValueError(f"expected {self.n_times} time value(s) per sample, got shape {tuple(t.shape)}")
+        arg = t.unsqueeze(-1) * self.freqs  # (B, n_times, F)
+        return self.mlp(torch.cat([arg.sin(), arg.cos()], dim=-1).flatten(1))
+
+
+class SphericalTemporalUNet(nn.Module):
+    """Noisy action sequence (B, T, n, C_act), times (B, n_times), condition (B, n, C_cond) -> (B, T, n, C_act).
+
+    Down path: one level per entry of ``down_dims`` (two residual blocks each, stride-2 convolution after all
+    but the last), two mid blocks, up path with skip connections (nearest upsampling + convolution), as in
+    Diffusion Policy's ConditionalUnet1D. T must be divisible by 2 ** (len(down_dims) - 1).
+    """
+
+    def __init__(self, lmax: int, action_channels: int, cond_channels: int, down_dims=(200, 400, 800),
+                 kernel: int = 5, time_dim: int = 128, n_times: int = 1):
+        super().__init__()
+        self.lmax = lmax
+        self.time = TimeEmbedding(time_dim, n_times)
+        c_cond = cond_channels + time_dim
+        dims = [action_channels, *down_dims]
+        pairs = list(zip(dims[:-1], dims[1:]))
+        self.down = nn.ModuleList()
+        for i, (ci, co) in enumerate(pairs):
+            last = i == len(pairs) - 1
+            self.down.append(nn.ModuleList([
+                ResidualBlock(lmax, ci, co, c_cond, kernel), ResidualBlock(lmax, co, co, c_cond, kernel),
+                nn.Identity() if last else DegreeConv1d(lmax, co, co, 3, stride=2),
+            ]))
+        mid = down_dims[-1]
+        self.mid = nn.ModuleList([ResidualBlock(lmax, mid, mid, c_cond, kernel) for _ in range(2)])
+        self.up = nn.ModuleList()
+        for ci, co in reversed(pairs[1:]):  # every up level doubles T back; the first skip is not reused
+            self.up.append(nn.ModuleList([
+                ResidualBlock(lmax, 2 * co, ci, c_cond, kernel), ResidualBlock(lmax, ci, ci, c_cond, kernel),
+                DegreeConv1d(lmax, ci, ci, 3),
+            ]))
+        self.final = nn.Sequential(ConvBlock(lmax, down_dims[0], down_dims[0], kernel),
+                                   DegreeLinear(lmax, down_dims[0], action_channels))
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        factor = 2 ** (len(self.down) - 1)
+        if x.shape[1] % factor:
+            raise ValueError(f"sequence length {x.shape[1]} must be divisible by {factor} for this U-Net")
+        emb = self.time(t)
+        extra = cond.new_zeros(cond.shape[0], num_coefficients(self.lmax), emb.shape[-1])
+        extra[:, 0] = emb
+        cond = torch.cat([cond, extra], dim=-1)  # the time is one more set of invariant channels
+        skips = []
+        for res1, res2, downsample in self.down:
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = downsample(x)
+        for block in self.mid:
+            x = block(x, cond)
+        for res1, res2, upsample in self.up:
+            x = torch.cat([x, skips.pop()], dim=-1)
+            x = upsample(res2(res1(x, cond), cond).repeat_interleave(2, dim=1))
+        return self.final(x)

@@ -1,0 +1,245 @@
+"""Exact SO(3) equivariance of every network module, checked against e3nn's Wigner matrices in float64.
+
+Each module gets random (not zero-initialised) weights and random rotations; outputs must transform by
+``o3.Irreps(...).D_from_matrix(R)`` to round-off (relative error < 1e-9).
+"""
+
+import pytest
+import torch
+from e3nn import o3
+
+from e3flow.model.fusion import Fusion
+from e3flow.model.image_encoder import ResNet18
+from e3flow.model.irreps import (
+    DegreeLinear,
+    EquivariantFFN,
+    EquivariantLayerNorm,
+    GateActivation,
+    edge_frame_rotation,
+    wigner_blocks,
+)
+from e3flow.model.network import E3FlowNetwork, NetworkConfig
+from e3flow.model.point_encoder import PointCloudEncoder, SO2Linear, farthest_point_sampling, knn
+from e3flow.model.proprio import action_to_irreps, irreps_to_action, proprio_to_irreps, quat_xyzw_to_matrix
+from e3flow.model.unet import EFiLM, SphericalTemporalUNet
+
+LMAX = 2
+IRREPS = o3.Irreps("0e + 1o + 2e")  # one channel of degrees 0, 1, 2 in e3nn's basis and layout
+TOL = 1e-9
+
+
+@pytest.fixture(autouse=True)
+def float64():
+    torch.set_default_dtype(torch.float64)
+    torch.manual_seed(0)
+    yield
+    torch.set_default_dtype(torch.float32)
+
+
+def D(R):
+    """e3nn's block-diagonal Wigner-D for degrees 0..2."""
+    return IRREPS.D_from_matrix(R)
+
+
+def rel_err(a, b):
+    return ((a - b).abs().max() / b.abs().max()).item()
+
+
+def randomise(module):
+    """Random weights everywhere, including biases and norm scales that default to 0 or 1."""
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(torch.randn_like(p) * 0.5)
+    return module.eval()
+
+
+def assert_equivariant(f, x, n_rot=3):
+    """f(D x) == D f(x) for x (..., 9, C)."""
+    y = f(x)
+    assert y.abs().max() > 1e-6, "output is zero: the check would be vacuous"
+    for _ in range(n_rot):
+        Dg = D(o3.rand_matrix())
+        err = rel_err(f(Dg @ x), Dg @ y)
+        assert err < TOL, err
+
+
+def test_basis_is_e3nns_and_wigner_blocks_match():
+    R = o3.rand_matrix(10)
+    assert torch.allclose(o3.Irrep("1o").D_from_matrix(R), R)  # l=1 is (x, y, z): D_1 = R
+    d1, d2 = wigner_blocks(R, 2)
+    assert rel_err(d2, o3.Irrep("2e").D_from_matrix(R)) < TOL
+    vec = torch.randn(100, 3)
+    Re = edge_frame_rotation(vec)
+    assert torch.allclose(Re @ torch.tensor([0.0, 1.0, 0.0]), vec / vec.norm(dim=-1, keepdim=True))
+    assert torch.allclose(Re.transpose(-1, -2) @ Re, torch.eye(3).expand(100, 3, 3)) and (torch.det(Re) > 0).all()
+
+
+@pytest.mark.parametrize("make", [
+    lambda: DegreeLinear(LMAX, 5, 7),
+    lambda: GateActivation(LMAX, 5),
+    lambda: EquivariantLayerNorm(LMAX, 5),
+    lambda: EquivariantFFN(LMAX, 5, 8),
+], ids=["DegreeLinear", "GateActivation", "EquivariantLayerNorm", "EquivariantFFN"])
+def test_node_layers_equivariant(make):
+    assert_equivariant(randomise(make()), torch.randn(4, 6, 9, 5))
+
+
+def test_so2_linear_commutes_with_rolls_about_the_edge_and_mixes_orders():
+    lin = randomise(SO2Linear(LMAX, 4, 6))
+    x = torch.randn(8, 9, 4)
+    for phi in torch.rand(3) * 6.28:
+        roll = o3.matrix_y(phi)
+        assert rel_err(lin(D(roll) @ x), D(roll) @ lin(x)) < TOL
+    # ... but it is not equivariant to general rotations (it is an edge-frame map, not a trivial one)
+    Dg = D(o3.rand_matrix())
+    assert rel_err(lin(Dg @ x), Dg @ lin(x)) > 1e-3
+
+
+def test_fps_and_knn():
+    pos = torch.randn(2, 200, 3)
+    idx = farthest_point_sampling(pos, 50)
+    assert idx.shape == (2, 50) and all(len(set(i.tolist())) == 50 for i in idx)
+    assert torch.equal(idx, farthest_point_sampling(pos, 50))  # deterministic
+    perm = torch.randperm(200)
+    idx_p = farthest_point_sampling(pos[:, perm], 50)
+    assert torch.equal(perm[idx_p].sort().values, idx.sort().values)  # independent of point order
+    nbr = knn(pos[:, :10], pos, 4, exclude_self=torch.arange(10).expand(2, 10))
+    d = torch.cdist(pos[:, :10], pos)
+    d[:, torch.arange(10), torch.arange(10)] = float("inf")
+    assert torch.equal(nbr.sort(-1).values, d.topk(4, largest=False).indices.sort(-1).values)
+
+
+def small_encoder(**kw):
+    return randomise(PointCloudEncoder(LMAX, (4, 8, 8, 8, 8), (64, 32, 16, 8, 4), 8, k=8, radial_basis=16, **kw))
+
+
+def rotate_cloud(cloud, center, R):
+    out = cloud.clone()
+    out[..., :3] = (cloud[..., :3] - center[:, None]) @ R.T + center[:, None]
+    return out
+
+
+@pytest.mark.parametrize("columns", [6, 3], ids=["colour", "no-colour"])
+def test_point_encoder_equivariant_and_translation_invariant(columns):
+    enc = small_encoder()
+    cloud, center = torch.randn(2, 90, columns), torch.randn(2, 3) * 0.2  # 90 points: not the sampler's 64
+    y = enc(cloud, center)
+    assert y.shape == (2, 9, 8) and y[:, 1:].abs().max() > 1e-6
+    for _ in range(3):
+        R = o3.rand_matrix()
+        assert rel_err(enc(rotate_cloud(cloud, center, R), center), D(R) @ y) < TOL
+    t = torch.randn(3)
+    shifted = cloud.clone()
+    shifted[..., :3] += t
+    assert rel_err(enc(shifted, center + t), y) < TOL
+    assert torch.equal(enc(cloud, center), y)  # deterministic in eval mode
+
+
+def test_image_encoder_shapes():
+    net = ResNet18(dim=32, width=8).eval()
+    tokens, pooled = net(torch.rand(2, 3, 84, 84) * 2 - 1)
+    assert tokens.shape == (2, 9, 32) and pooled.shape == (2, 32)
+
+
+@pytest.mark.parametrize("mode", ["fem", "cat"])
+def test_fusion_touches_type0_only(mode):
+    fusion = randomise(Fusion(mode, 8, 12))
+    x, tokens, pooled = torch.randn(3, 9, 8), torch.randn(3, 5, 12), torch.randn(3, 12)
+    y = fusion(x, tokens, pooled)
+    assert torch.equal(y[:, 1:], x[:, 1:])  # every type >= 1 coefficient bit-identical
+    y2 = fusion(x, tokens + torch.randn_like(tokens), pooled + torch.randn_like(pooled))
+    assert (y2[:, 0] - y[:, 0]).abs().max() > 1e-3  # the image changes type-0 features
+    assert torch.equal(y2[:, 1:], x[:, 1:])
+
+
+def test_proprio_and_actions_rotate_as_vectors():
+    q = torch.randn(5, 4)
+    rot = quat_xyzw_to_matrix(q)
+    assert torch.allclose(rot, quat_xyzw_to_matrix(-q)) and torch.allclose(rot @ rot.transpose(-1, -2), torch.eye(3).expand(5, 3, 3))
+    pos, grip = torch.randn(5, 3), torch.rand(5, 2)
+    R = o3.rand_matrix()
+    x = proprio_to_irreps(pos, rot, grip, LMAX)
+    assert rel_err(proprio_to_irreps(pos @ R.T, R @ rot, grip, LMAX), D(R) @ x) < TOL
+    a = torch.randn(5, 16, 10)
+    assert torch.equal(irreps_to_action(action_to_irreps(a, LMAX)), a)
+    a_rot = torch.cat([(a[..., :9].unflatten(-1, (3, 3)) @ R.T).flatten(-2), a[..., 9:]], -1)
+    assert rel_err(action_to_irreps(a_rot, LMAX), D(R) @ action_to_irreps(a, LMAX)) < TOL
+
+
+def test_efilm_equivariant_and_keeps_sign_of_scalars():
+    film = randomise(EFiLM(LMAX, 6, 5))
+    h, cond = torch.randn(2, 8, 9, 5), torch.randn(2, 9, 6)
+    y = film(h, cond)
+    for _ in range(3):
+        Dg = D(o3.rand_matrix())
+        assert rel_err(film(Dg @ h, Dg @ cond), Dg @ y) < TOL
+    # l = 0 is gamma * h + beta: flipping h0 changes the output (gamma * |h| + beta would not)
+    h_flip = h.clone()
+    h_flip[:, :, 0] *= -1
+    assert (film(h_flip, cond)[:, :, 0] - y[:, :, 0]).abs().max() > 1e-3
+
+
+def small_unet():
+    return randomise(SphericalTemporalUNet(LMAX, 3, 6, down_dims=(8, 12, 16), kernel=5, time_dim=8))
+
+
+def test_unet_equivariant():
+    unet = small_unet()
+    x, t, cond = torch.randn(2, 16, 9, 3), torch.rand(2, 1), torch.randn(2, 9, 6)
+    y = unet(x, t, cond)
+    assert y.shape == x.shape
+    for _ in range(3):
+        Dg = D(o3.rand_matrix())
+        assert rel_err(unet(Dg @ x, t, Dg @ cond), Dg @ y) < TOL
+
+
+def test_gripper_output_sees_the_trajectory_geometry():
+    unet = small_unet()
+    x, t, cond = torch.randn(1, 16, 9, 3), torch.rand(1, 1), torch.randn(1, 9, 6)
+    x2 = x.clone()
+    x2[:, :, 1:4] += 0.5 * torch.randn(1, 16, 3, 3)  # only positions and rotation columns (l = 1) change
+    g, g2 = unet(x, t, cond)[:, :, 0, 0], unet(x2, t, cond)[:, :, 0, 0]
+    assert (g - g2).abs().max() > 1e-3 * g.abs().max()
+
+
+def tiny_config(**kw):
+    return NetworkConfig(encoder_channels=(4, 8, 8, 8, 8), encoder_points=(64, 32, 16, 8, 4), visual_dim=8,
+                         knn_k=8, radial_basis=16, image_width=8, image_dim=8, unet_down_dims=(8, 12, 16),
+                         time_dim=8, **kw)
+
+
+def random_observation(B=2, To=2, N=80):
+    q = torch.randn(B, To, 4)
+    return dict(point_cloud=torch.cat([torch.randn(B, To, N, 3), torch.rand(B, To, N, 3)], -1),
+                image=torch.rand(B, To, 3, 84, 84) * 2 - 1, eef_pos=torch.randn(B, To, 3) * 0.1,
+                eef_rot=quat_xyzw_to_matrix(q), gripper=torch.rand(B, To, 2), center=torch.randn(B, 3) * 0.1)
+
+
+@pytest.mark.parametrize("fusion", ["fem", "cat", "none"])
+def test_whole_network_equivariant(fusion):
+    net = randomise(E3FlowNetwork(tiny_config(fusion=fusion)))
+    obs = random_observation()
+    x, t = torch.randn(2, 16, 9, 3), torch.rand(2, 1)
+    v = net.denoise(x, t, net.encode(**obs))
+    for _ in range(2):
+        R = o3.rand_matrix()
+        c = obs["center"]
+        rot = dict(obs, point_cloud=rotate_cloud(obs["point_cloud"].flatten(1, 2), c, R).unflatten(1, (2, 80)),
+                   eef_pos=(obs["eef_pos"] - c[:, None]) @ R.T + c[:, None], eef_rot=R @ obs["eef_rot"])
+        assert rel_err(net.denoise(D(R) @ x, t, net.encode(**rot)), D(R) @ v) < TOL
+
+
+def test_presets_shapes_and_sizes(capsys):
+    for name in ("cpu", "paper"):
+        torch.set_default_dtype(torch.float32)
+        net = E3FlowNetwork(NetworkConfig.preset(name)).eval()
+        counts = {part: sum(p.numel() for p in getattr(net, part).parameters()) for part in ("points", "image", "fusion", "unet")}
+        with capsys.disabled():
+            print(f"\npreset {name}: " + ", ".join(f"{k} {v / 1e6:.2f} M" for k, v in counts.items())
+                  + f", condition channels {net.cond_channels}")
+        if name == "paper":
+            assert 5e6 < counts["points"] < 12e6  # the predecessor's encoder: about 7.3 M
+    with pytest.raises(ValueError, match="fusion"):
+        NetworkConfig(fusion="sum")
+    with pytest.raises(ValueError, match="unknown preset"):
+        NetworkConfig.preset("gpu")
