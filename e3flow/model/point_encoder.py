@@ -167,8 +167,10 @@ class GraphAttentionLevel(nn.Module):
         self.num_points, self.k = num_points, k  # num_points None: pool everything into one node at the origin
         self.norm = EquivariantLayerNorm(lmax, c_in)
         pooled = num_points is None
-        self.attn = EdgeAttention(lmax, c_in, 0 if pooled else c_in, c_out, heads, radial_basis, cutoff)
-        self.out = DegreeLinear(lmax, c_out, c_out)
+        # Messages are 16x more numerous than nodes: keep them at half width, widen per node afterwards.
+        hidden = max(heads, c_out // 2)
+        self.attn = EdgeAttention(lmax, c_in, 0 if pooled else c_in, hidden, heads, radial_basis, cutoff)
+        self.out = DegreeLinear(lmax, hidden, c_out)
         self.skip = None if pooled else DegreeLinear(lmax, c_in, c_out, bias=False)
         self.ffn = EquivariantFFN(lmax, c_out, 2 * c_out)
 
