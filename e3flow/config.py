@@ -1,0 +1,78 @@
+"""E3FlowConfig: the policy's typed configuration (saved as config.json with every checkpoint)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from e3flow.model.network import NetworkConfig
+
+METHODS = ("rectified_flow", "ddpm", "ddim", "meanflow", "alphaflow")
+#: inference steps when ``num_inference_steps`` is None (the paper's Tables 2 and 5)
+DEFAULT_STEPS = {"rectified_flow": 10, "ddpm": 100, "ddim": 10, "meanflow": 1, "alphaflow": 1}
+
+
+@dataclass
+class E3FlowConfig:
+    """Every knob of the policy. Variants of the paper's tables are values of ``method`` and ``fusion``."""
+
+    n_obs_steps: int = 2
+    """Observation steps To fed to the network."""
+    horizon: int = 16
+    """Predicted action steps T."""
+    n_action_steps: int = 8
+    """Executed steps per chunk (actions To-1 .. To-1+n_action_steps-1 of the prediction)."""
+    method: str = "rectified_flow"
+    """Generative method: 'rectified_flow', 'ddpm', 'ddim' (the SDP baseline), 'meanflow', 'alphaflow' (one-step)."""
+    num_inference_steps: int | None = None
+    """Sampling steps; None picks the method's default (RF 10, DDPM 100, DDIM 10, MeanFlow/alpha-Flow 1)."""
+    num_train_timesteps: int = 100
+    """Diffusion steps of the DDPM/DDIM noise schedule (squared cosine)."""
+    meanflow_ratio: float = 0.25
+    """MeanFlow / alpha-Flow: fraction of training samples with r < t (the rest are plain flow matching)."""
+    alpha: float = 0.5
+    """alpha-Flow: interpolation between trajectory flow matching (1) and MeanFlow (-> 0)."""
+    fusion: str = "fem"
+    """Image fusion: 'fem', 'cat', 'none' (point cloud only). The source of truth for network.fusion."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Network sizes."""
+
+    def __post_init__(self):
+        if isinstance(self.network, dict):
+            self.network = NetworkConfig.from_dict(self.network)
+        if self.method not in METHODS:
+            raise ValueError(f"E3FlowConfig.method must be one of {METHODS}, got {self.method!r}")
+        if self.n_obs_steps < 1 or self.n_action_steps < 1:
+            raise ValueError("E3FlowConfig.n_obs_steps and n_action_steps must be >= 1")
+        if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
+            raise ValueError(f"E3FlowConfig: n_obs_steps - 1 + n_action_steps ({self.n_obs_steps - 1 + self.n_action_steps})"
+                             f" exceeds horizon ({self.horizon})")
+        if self.num_inference_steps is not None and self.num_inference_steps < 1:
+            raise ValueError("E3FlowConfig.num_inference_steps must be >= 1")
+        if self.method in ("ddpm", "ddim") and self.steps > self.num_train_timesteps:
+            raise ValueError("E3FlowConfig.num_inference_steps cannot exceed num_train_timesteps")
+        # one source of truth for what both the policy and the network need
+        self.network.fusion = self.fusion
+        self.network.n_obs_steps = self.n_obs_steps
+        self.network.n_times = 2 if self.method in ("meanflow", "alphaflow") else 1
+        self.network.__post_init__()
+
+    @property
+    def steps(self) -> int:
+        return self.num_inference_steps or DEFAULT_STEPS[self.method]
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "E3FlowConfig":
+        """'paper' or 'cpu' network sizes; any field can be overridden (``method="ddpm"``...)."""
+        return cls(network=NetworkConfig.preset(name), **overrides)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "E3FlowConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown E3FlowConfig field(s): {sorted(unknown)}")
+        return cls(**d)

@@ -1,0 +1,256 @@
+"""E3FlowPolicy: the one API that training, evaluation, the twin and deployment call.
+
+    policy = E3FlowPolicy(E3FlowConfig.preset("cpu"))
+    out = policy.predict_action(obs)       # obs: str -> (B, To, *)  ->  "action" (B, Ta, 10), "action_pred" (B, T, 10)
+    loss, info = policy.forward(batch)     # batch = obs + "action" (B, T, 10)
+    policy.save_pretrained(path); E3FlowPolicy.from_pretrained(path)
+
+Actions are absolute world-frame TCP poses: position (3), rotation columns 1 and 2 (3 + 3), gripper (1).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from collections import deque
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from e3flow.config import E3FlowConfig
+from e3flow.generative import make_method
+from e3flow.model.network import E3FlowNetwork
+from e3flow.model.proprio import action_to_irreps, irreps_to_action, quat_xyzw_to_matrix
+
+OBS_KEYS = ("point_cloud", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+ACTION_DIM = 10
+
+
+class Normalizer(nn.Module):
+    """SE(3)-compatible normalisation, fitted from data and saved with the policy; identity until fitted.
+
+    Positions (cloud, eef of every step, actions) are centred on the latest eef position and divided by ONE
+    isotropic scale; rotation columns are left alone; colour, gripper qpos, action gripper and image get a
+    per-channel affine map to [-1, 1].
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("pos_scale", torch.ones(()))
+        for name, dim in (("colour", 3), ("gripper", 2), ("action_gripper", 1), ("image", 3)):
+            self.register_buffer(f"{name}_offset", torch.zeros(dim))
+            self.register_buffer(f"{name}_scale", torch.ones(dim))
+
+    @torch.no_grad()
+    def fit(self, point_cloud: torch.Tensor, eef_pos: torch.Tensor, gripper: torch.Tensor, action: torch.Tensor,
+            image: torch.Tensor | None = None) -> None:
+        """From training samples: point_cloud (S, To, N, 3|6), eef_pos (S, To, 3), gripper (S, To, 2),
+        action (S, T, 10), image (S, To, 3, H, W) in [0, 1] or None."""
+        center = eef_pos[:, -1]
+        dist = torch.cat([(action[..., :3] - center[:, None]).norm(dim=-1).flatten(),
+                          (eef_pos - center[:, None]).norm(dim=-1).flatten()])
+        self.pos_scale.copy_(dist.max().clamp(min=1e-3))  # actions and proprio land in the unit ball
+
+        def minmax(name, x):
+            lo, hi = x.amin(0), x.amax(0)
+            span = (hi - lo).clamp(min=1e-6)
+            getattr(self, f"{name}_scale").copy_(2 / span)
+            getattr(self, f"{name}_offset").copy_((hi + lo) / 2)
+
+        if point_cloud.shape[-1] == 6:
+            minmax("colour", point_cloud[..., 3:].reshape(-1, 3))
+        minmax("gripper", gripper.reshape(-1, 2))
+        minmax("action_gripper", action[..., 9:].reshape(-1, 1))
+        if image is not None:
+            minmax("image", image.transpose(2, -1).reshape(-1, 3))
+
+    def _affine(self, name, x, inverse=False):
+        off, sc = getattr(self, f"{name}_offset"), getattr(self, f"{name}_scale")
+        return x / sc + off if inverse else (x - off) * sc
+
+    def observation(self, obs: dict) -> dict:
+        """Raw observation dict -> network inputs in the normalised, gripper-centred frame (center = 0)."""
+        eef = obs["robot0_eef_pos"]
+        center = eef[:, -1]
+        cloud = obs["point_cloud"]
+        xyz = (cloud[..., :3] - center[:, None, None]) / self.pos_scale
+        if cloud.shape[-1] == 6:
+            xyz = torch.cat([xyz, self._affine("colour", cloud[..., 3:])], -1)
+        image = obs["robot0_eye_in_hand_image"]
+        image = self._affine("image", image.transpose(2, -1)).transpose(2, -1)
+        return dict(point_cloud=xyz, image=image, eef_pos=(eef - center[:, None]) / self.pos_scale,
+                    eef_rot=quat_xyzw_to_matrix(obs["robot0_eef_quat"]),
+                    gripper=self._affine("gripper", obs["robot0_gripper_qpos"]),
+                    center=torch.zeros_like(center)), center
+
+    def action(self, action: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+        pos = (action[..., :3] - center[:, None]) / self.pos_scale
+        return torch.cat([pos, action[..., 3:9], self._affine("action_gripper", action[..., 9:])], -1)
+
+    def unnormalize_action(self, x: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
+        pos = x[..., :3] * self.pos_scale + center[:, None]
+        return torch.cat([pos, gram_schmidt(x[..., 3:9]), self._affine("action_gripper", x[..., 9:], inverse=True)], -1)
+
+
+def gram_schmidt(cols: torch.Tensor) -> torch.Tensor:
+    """Two rotation columns (..., 6), possibly noisy -> the orthonormalised pair (..., 6)."""
+    a, b = cols[..., :3], cols[..., 3:]
+    c1 = a / a.norm(dim=-1, keepdim=True)
+    b = b - (c1 * b).sum(-1, keepdim=True) * c1
+    return torch.cat([c1, b / b.norm(dim=-1, keepdim=True)], -1)
+
+
+def validate_observation(obs: dict, cfg: E3FlowConfig, needs_image: bool) -> None:
+    """Clear errors for missing keys, wrong shapes, NaNs and empty clouds, naming the key."""
+    To = cfg.n_obs_steps
+    expected = {"point_cloud": None, "robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,)}
+    if needs_image:
+        expected["robot0_eye_in_hand_image"] = (3, None, None)
+    B = None
+    for key, tail in expected.items():
+        if key not in obs:
+            raise KeyError(f"observation is missing {key!r} (has {sorted(obs)})")
+        x = obs[key]
+        if not torch.is_tensor(x):
+            raise TypeError(f"observation {key!r} must be a torch tensor, got {type(x).__name__}")
+        if key == "point_cloud":
+            if x.dim() != 4 or x.shape[-1] not in (3, 6):
+                raise ValueError(f"observation 'point_cloud' must be (B, To, N, 3 or 6), got {tuple(x.shape)}")
+            if x.shape[2] == 0:
+                raise ValueError("observation 'point_cloud' is empty (N = 0)")
+        elif x.dim() != 2 + len(tail) or any(t is not None and s != t for s, t in zip(x.shape[2:], tail)):
+            raise ValueError(f"observation {key!r} must be (B, To, {', '.join('*' if t is None else str(t) for t in tail)}),"
+                             f" got {tuple(x.shape)}")
+        if x.shape[1] != To:
+            raise ValueError(f"observation {key!r} has {x.shape[1]} steps, the policy needs n_obs_steps = {To}")
+        if B is not None and x.shape[0] != B:
+            raise ValueError(f"observation {key!r} has batch {x.shape[0]}, other keys have {B}")
+        B = x.shape[0]
+        if not torch.isfinite(x).all():
+            raise ValueError(f"observation {key!r} contains NaN or inf")
+
+
+class E3FlowPolicy(nn.Module):
+    def __init__(self, config: E3FlowConfig):
+        super().__init__()
+        self.config = config
+        self.network = E3FlowNetwork(config.network)
+        self.normalizer = Normalizer()
+        self.method = make_method(config)
+        self.reset()
+
+    # ---- inference ---------------------------------------------------------------------------------------
+    def _model(self, cond):
+        def velocity(x, t):
+            return irreps_to_action(self.network.denoise(action_to_irreps(x, self.config.network.lmax), t, cond))
+        return velocity
+
+    def _device_dtype(self, obs):
+        p = next(self.parameters())
+        return {k: v.to(device=p.device, dtype=p.dtype) if torch.is_tensor(v) and v.is_floating_point() else v
+                for k, v in obs.items()}
+
+    @torch.no_grad()
+    def predict_action(self, obs: dict, noise: torch.Tensor | None = None,
+                       step_noise: torch.Tensor | None = None) -> dict:
+        """obs: str -> (B, To, *) -> {"action": (B, n_action_steps, 10), "action_pred": (B, horizon, 10), "timing"}.
+
+        ``noise`` is the initial sample x0 (B, horizon, 10) in the normalised, gripper-centred action space;
+        ``step_noise`` (B, steps, horizon, 10) fixes DDPM's per-step noise. The observation is encoded once.
+        """
+        validate_observation(obs, self.config, self.network.image is not None)
+        obs = self._device_dtype(obs)
+        t0 = time.perf_counter()
+        net_obs, center = self.normalizer.observation(obs)
+        cond = self.network.encode(**net_obs)
+        t1 = time.perf_counter()
+        B, T = center.shape[0], self.config.horizon
+        if noise is None:
+            noise = torch.randn(B, T, ACTION_DIM, device=center.device, dtype=center.dtype)
+        elif noise.shape != (B, T, ACTION_DIM):
+            raise ValueError(f"noise must be (B, horizon, 10) = {(B, T, ACTION_DIM)}, got {tuple(noise.shape)}")
+        x = self.method.sample(self._model(cond), noise, step_noise)
+        pred = self.normalizer.unnormalize_action(x, center)
+        start = self.config.n_obs_steps - 1
+        t2 = time.perf_counter()
+        return {"action": pred[:, start: start + self.config.n_action_steps], "action_pred": pred,
+                "timing": {"encode_ms": 1e3 * (t1 - t0), "total_ms": 1e3 * (t2 - t0)}}
+
+    def reset(self) -> None:
+        """Clear the observation and action queues (call at every episode start)."""
+        self._obs_queue: deque = deque(maxlen=self.config.n_obs_steps)
+        self._action_queue: deque = deque()
+
+    @torch.no_grad()
+    def select_action(self, obs: dict) -> torch.Tensor:
+        """One step at a time: obs str -> (B, *) -> action (B, 10); a new chunk when the queue runs dry."""
+        self._obs_queue.append(obs)
+        while len(self._obs_queue) < self.config.n_obs_steps:  # the first step fills the history
+            self._obs_queue.appendleft(obs)
+        if not self._action_queue:
+            stacked = {k: torch.stack([o[k] for o in self._obs_queue], 1) for k in obs}
+            self._action_queue.extend(self.predict_action(stacked)["action"].unbind(1))
+        return self._action_queue.popleft()
+
+    # ---- training ----------------------------------------------------------------------------------------
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
+        """batch = obs (B, To, *) + "action" (B, horizon, 10) -> (loss, info)."""
+        if "action" not in batch:
+            raise KeyError("batch is missing 'action'")
+        if batch["action"].shape[1:] != (self.config.horizon, ACTION_DIM):
+            raise ValueError(f"batch 'action' must be (B, {self.config.horizon}, 10), got {tuple(batch['action'].shape)}")
+        validate_observation(batch, self.config, self.network.image is not None)
+        batch = self._device_dtype(batch)
+        net_obs, center = self.normalizer.observation(batch)
+        a = self.normalizer.action(batch["action"], center)
+        cond = self.network.encode(**net_obs)
+        loss = self.method.loss(self._model(cond), a, torch.randn_like(a))
+        return loss, {"loss": loss.item()}
+
+    # ---- checkpoints -------------------------------------------------------------------------------------
+    def save_pretrained(self, path: str | Path) -> None:
+        """Write config.json + model.safetensors (weights and normaliser) into the folder ``path``, atomically."""
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        _atomic_write(path / "model.safetensors", lambda f: save_file(state, f))
+        _atomic_write(path / "config.json", lambda f: Path(f).write_text(json.dumps(self.config.to_dict(), indent=2)))
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, map_location: str = "cpu") -> "E3FlowPolicy":
+        path = Path(path)
+        for name in ("config.json", "model.safetensors"):
+            if not (path / name).is_file():
+                raise FileNotFoundError(f"{path}: no {name} (not an E3Flow checkpoint folder)")
+        try:
+            config = E3FlowConfig.from_dict(json.loads((path / "config.json").read_text()))
+        except (json.JSONDecodeError, TypeError, ValueError) as e:
+            raise ValueError(f"{path / 'config.json'}: {e}") from e
+        policy = cls(config)
+        state = load_file(str(path / "model.safetensors"), device=map_location)
+        own = policy.state_dict()
+        missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
+        if missing or unexpected:
+            raise ValueError(f"{path / 'model.safetensors'} does not match config.json: missing {missing[:5]},"
+                             f" unexpected {unexpected[:5]}")
+        for k, v in state.items():
+            if v.shape != own[k].shape:
+                raise ValueError(f"{path / 'model.safetensors'}: {k} has shape {tuple(v.shape)},"
+                                 f" config.json implies {tuple(own[k].shape)}")
+        policy.load_state_dict(state)
+        return policy.eval()
+
+
+def _atomic_write(target: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

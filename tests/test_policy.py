@@ -1,0 +1,179 @@
+"""E3FlowPolicy: end-to-end SE(3) equivariance of predict_action, checkpoints, errors, queues, learning."""
+
+import json
+
+import pytest
+import torch
+from e3nn import o3
+
+from e3flow import E3FlowConfig, E3FlowPolicy
+from e3flow.config import METHODS
+from e3flow.model.network import NetworkConfig
+from e3flow.model.proprio import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+
+TINY = dict(encoder_channels=(4, 8, 8, 8, 8), encoder_points=(48, 24, 12, 8, 4), visual_dim=8, knn_k=6,
+            radial_basis=8, image_width=4, image_dim=8, unet_down_dims=(8, 12, 16), time_dim=8)
+
+
+def tiny_policy(**kw) -> E3FlowPolicy:
+    return E3FlowPolicy(E3FlowConfig(network=NetworkConfig(**TINY), **kw))
+
+
+def observation(B=2, To=2, N=60, colour=True):
+    g = torch.Generator().manual_seed(1)
+    xyz = torch.randn(B, To, N, 3, generator=g) * 0.3
+    cloud = torch.cat([xyz, torch.rand(B, To, N, 3, generator=g)], -1) if colour else xyz
+    return {"point_cloud": cloud, "robot0_eye_in_hand_image": torch.rand(B, To, 3, 84, 84, generator=g),
+            "robot0_eef_pos": torch.randn(B, To, 3, generator=g) * 0.1,
+            "robot0_eef_quat": torch.nn.functional.normalize(torch.randn(B, To, 4, generator=g), dim=-1),
+            "robot0_gripper_qpos": torch.rand(B, To, 2, generator=g) * 0.04}
+
+
+def randomise(policy, seed=0):
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        for p in policy.network.parameters():
+            p.copy_(torch.randn_like(p) * 0.3)
+    n = policy.normalizer  # fitted-looking statistics
+    n.pos_scale.fill_(0.4)
+    for name in ("colour", "gripper", "action_gripper", "image"):
+        getattr(n, f"{name}_offset").uniform_(-0.2, 0.2)
+        getattr(n, f"{name}_scale").uniform_(0.5, 2.0)
+    return policy.eval()
+
+
+def transform_scene(obs, R, t):
+    """Rotate about the world origin by R and translate by t: clouds, eef poses; colour, images, gripper fixed."""
+    out = dict(obs)
+    c = obs["point_cloud"]
+    out["point_cloud"] = torch.cat([c[..., :3] @ R.T + t, c[..., 3:]], -1)
+    out["robot0_eef_pos"] = obs["robot0_eef_pos"] @ R.T + t
+    out["robot0_eef_quat"] = matrix_to_quat_xyzw(R @ quat_xyzw_to_matrix(obs["robot0_eef_quat"]))
+    return out
+
+
+def rotate_actions(a, R, t=None):
+    """(..., 10): position -> R p + t, both columns -> R c, gripper unchanged."""
+    pos = a[..., :3] @ R.T + (0 if t is None else t)
+    return torch.cat([pos, a[..., 3:6] @ R.T, a[..., 6:9] @ R.T, a[..., 9:]], -1)
+
+
+@pytest.mark.parametrize("fusion", ["fem", "cat", "none"])
+@pytest.mark.parametrize("method", METHODS)
+def test_predict_action_is_se3_equivariant(method, fusion):
+    torch.set_default_dtype(torch.float64)
+    try:
+        policy = randomise(tiny_policy(method=method, fusion=fusion).double())
+        obs = {k: v.double() for k, v in observation().items()}
+        steps = policy.config.steps
+        noise = torch.randn(2, 16, 10)
+        step_noise = torch.randn(2, steps, 16, 10) if method == "ddpm" else None
+        out = policy.predict_action(obs, noise=noise, step_noise=step_noise)
+        for _ in range(2):
+            R, t = o3.rand_matrix(), torch.randn(3)
+            rot_step = rotate_actions(step_noise, R) if step_noise is not None else None
+            out2 = policy.predict_action(transform_scene(obs, R, t), noise=rotate_actions(noise, R), step_noise=rot_step)
+            expect = rotate_actions(out["action_pred"], R, t)
+            err = (out2["action_pred"] - expect).abs().max() / out["action_pred"].abs().max()
+            assert err < 1e-6, err
+            assert torch.equal(out2["action"], out2["action_pred"][:, 1:9])
+    finally:
+        torch.set_default_dtype(torch.float32)
+
+
+def test_save_load_round_trip_gives_identical_actions(tmp_path):
+    policy = randomise(tiny_policy(method="rectified_flow"))
+    obs, noise = observation(), torch.randn(2, 16, 10)
+    a = policy.predict_action(obs, noise=noise)["action"]
+    policy.save_pretrained(tmp_path / "ckpt")
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["config.json", "model.safetensors"]
+    loaded = E3FlowPolicy.from_pretrained(tmp_path / "ckpt")
+    assert torch.equal(loaded.predict_action(obs, noise=noise)["action"], a)
+    assert loaded.normalizer.pos_scale.item() == pytest.approx(0.4)
+
+
+def test_bad_checkpoints_name_the_field(tmp_path):
+    policy = tiny_policy()
+    policy.save_pretrained(tmp_path)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    cfg["network"]["time_dim"] = 16
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="has shape"):
+        E3FlowPolicy.from_pretrained(tmp_path)
+    cfg["methd"] = "ddpm"
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="methd"):
+        E3FlowPolicy.from_pretrained(tmp_path)
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        E3FlowPolicy.from_pretrained(tmp_path / "nothing")
+    with pytest.raises(ValueError, match="method"):
+        E3FlowConfig(method="ddpn")
+
+
+@pytest.mark.parametrize("change, match", [
+    (lambda o: o.pop("robot0_eef_quat"), "missing 'robot0_eef_quat'"),
+    (lambda o: o.update(robot0_eef_pos=torch.zeros(2, 2, 4)), "'robot0_eef_pos' must be"),
+    (lambda o: o["robot0_gripper_qpos"].__setitem__((0, 0, 0), float("nan")), "'robot0_gripper_qpos' contains NaN"),
+    (lambda o: o.update(point_cloud=torch.zeros(2, 2, 0, 6)), "'point_cloud' is empty"),
+    (lambda o: o.update(point_cloud=torch.zeros(2, 3, 10, 6)), "'point_cloud' has 3 steps"),
+])
+def test_bad_observations_name_the_key(change, match):
+    policy = tiny_policy()
+    obs = observation()
+    change(obs)
+    with pytest.raises((KeyError, ValueError), match=match):
+        policy.predict_action(obs)
+
+
+def test_cloud_without_colour_and_other_sizes():
+    policy = tiny_policy(fusion="none")
+    out = policy.predict_action({k: v for k, v in observation(N=37, colour=False).items()})
+    assert out["action"].shape == (2, 8, 10) and out["action_pred"].shape == (2, 16, 10)
+    cols = out["action"][..., 3:9].unflatten(-1, (2, 3))
+    assert torch.allclose(cols.norm(dim=-1), torch.ones(2, 8, 2), atol=1e-5)
+    assert torch.allclose((cols[..., 0, :] * cols[..., 1, :]).sum(-1), torch.zeros(2, 8), atol=1e-5)
+
+
+def test_select_action_queues_one_chunk():
+    policy = tiny_policy(num_inference_steps=2)
+    obs = {k: v[:, 0] for k, v in observation().items()}
+    calls = []
+    original = policy.predict_action
+    policy.predict_action = lambda o, **kw: calls.append(o) or original(o, **kw)
+    actions = [policy.select_action(obs) for _ in range(9)]
+    assert all(a.shape == (2, 10) for a in actions)
+    assert len(calls) == 2  # 8 actions per chunk, so the 9th step predicts again
+    assert calls[0]["point_cloud"].shape[:2] == (2, 2)  # history padded with the first observation
+    policy.reset()
+    assert not policy._action_queue and not policy._obs_queue
+
+
+@pytest.mark.parametrize("method", ["rectified_flow", "meanflow"])
+def test_tiny_training_run_drives_the_loss_down(method):
+    torch.manual_seed(0)
+    policy = tiny_policy(method=method, fusion="none")
+    obs = observation(B=8)
+    # actions: a straight line from the gripper, a deterministic function of the observation
+    start = obs["robot0_eef_pos"][:, -1:]
+    steps = torch.linspace(0, 0.2, 16)[None, :, None]
+    pos = start + steps * torch.tensor([1.0, 0.5, 0.0])
+    cols = quat_xyzw_to_matrix(obs["robot0_eef_quat"][:, -1])[:, :, :2].transpose(1, 2).flatten(1)
+    action = torch.cat([pos, cols[:, None].expand(8, 16, 6), torch.ones(8, 16, 1) * 0.02], -1)
+    batch = {**obs, "action": action}
+    policy.normalizer.fit(obs["point_cloud"], obs["robot0_eef_pos"], obs["robot0_gripper_qpos"], action)
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+
+    def held_out_loss():  # the same noise and times before and after training
+        torch.manual_seed(123)
+        with torch.no_grad():
+            return sum(policy(batch)[0].item() for _ in range(4)) / 4
+
+    before = held_out_loss()
+    for _ in range(60):
+        loss, info = policy(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    after = held_out_loss()
+    print(f"{method}: loss {before:.3f} -> {after:.3f}")
+    assert after < 0.6 * before  # an untrained or gradient-less policy stays near 1.0x
