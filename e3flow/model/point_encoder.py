@@ -36,12 +36,12 @@ def farthest_point_sampling(pos: torch.Tensor, m: int, start: torch.Tensor | Non
         return torch.arange(N, device=pos.device).expand(B, N)
     idx = pos.new_zeros(B, m, dtype=torch.long)
     cur = pos.norm(dim=-1).argmax(-1) if start is None else start
+    sq = torch.cdist(pos, pos).pow_(2)  # all pairwise distances once: the loop then does 3 small ops per sample
     dist = torch.full((B, N), float("inf"), dtype=pos.dtype, device=pos.device)
     batch = torch.arange(B, device=pos.device)
     for i in range(m):
         idx[:, i] = cur
-        d = (pos - pos[batch, cur].unsqueeze(1)).pow(2).sum(-1)
-        dist = torch.minimum(dist, d)
+        torch.minimum(dist, sq[batch, cur], out=dist)
         cur = dist.argmax(-1)
     return idx
 
