@@ -72,8 +72,11 @@ class Normalizer(nn.Module):
         off, sc = getattr(self, f"{name}_offset"), getattr(self, f"{name}_scale")
         return x / sc + off if inverse else (x - off) * sc
 
-    def observation(self, obs: dict) -> dict:
-        """Raw observation dict -> network inputs in the normalised, gripper-centred frame (center = 0)."""
+    def observation(self, obs: dict) -> tuple[dict, torch.Tensor]:
+        """Raw observation dict -> (network inputs in the normalised, gripper-centred frame, the centre (B, 3)).
+
+        The centre is the latest eef position; the network then gets center = 0.
+        """
         eef = obs["robot0_eef_pos"]
         center = eef[:, -1]
         cloud = obs["point_cloud"]

@@ -27,16 +27,6 @@ def degree_slice(l: int) -> slice:
     return slice(l * l, (l + 1) * (l + 1))
 
 
-def wigner_D(lmax: int, R: torch.Tensor) -> torch.Tensor:
-    """Block-diagonal Wigner-D matrices of rotations R (..., 3, 3) -> (..., (lmax+1)^2, (lmax+1)^2)."""
-    n = num_coefficients(lmax)
-    D = R.new_zeros(*R.shape[:-2], n, n)
-    for l in range(lmax + 1):
-        s = degree_slice(l)
-        D[..., s, s] = o3.Irrep(l, (-1) ** l).D_from_matrix(R)
-    return D
-
-
 def edge_frame_rotation(vec: torch.Tensor) -> torch.Tensor:
     """A rotation matrix (..., 3, 3) that takes the +y axis onto the direction of each nonzero ``vec`` (..., 3).
 
