@@ -45,7 +45,7 @@ def matmul_gflops(device: str, n: int = 1024, repeats: int = 10) -> float:
     return 2 * n**3 / timed(lambda: a @ b, repeats, device) / 1e9
 
 
-def observation(cfg: NetworkConfig, device: str, n_points: int = 1024):
+def observation(cfg: NetworkConfig, n_points: int = 1024):
     To = cfg.n_obs_steps
     return dict(point_cloud=torch.cat([torch.randn(1, To, n_points, 3) * 0.3, torch.rand(1, To, n_points, 3)], -1),
                 image=torch.rand(1, To, 3, 84, 84) * 2 - 1, eef_pos=torch.zeros(1, To, 3),
@@ -68,7 +68,7 @@ def main() -> None:
     for preset in ("cpu", "paper"):
         cfg = NetworkConfig.preset(preset)
         net = E3FlowNetwork(cfg).eval().to(dev)
-        obs = {k: v.to(dev) for k, v in observation(cfg, dev).items()}
+        obs = {k: v.to(dev) for k, v in observation(cfg).items()}
         with torch.inference_mode():
             cond = net.encode(**obs)
             x, t = torch.randn(1, 16, 9, 3, device=dev), torch.rand(1, 1, device=dev)

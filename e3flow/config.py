@@ -51,11 +51,10 @@ class E3FlowConfig:
             raise ValueError("E3FlowConfig.num_inference_steps must be >= 1")
         if self.method in ("ddpm", "ddim") and self.steps > self.num_train_timesteps:
             raise ValueError("E3FlowConfig.num_inference_steps cannot exceed num_train_timesteps")
-        # one source of truth for what both the policy and the network need
-        self.network.fusion = self.fusion
-        self.network.n_obs_steps = self.n_obs_steps
-        self.network.n_times = 2 if self.method in ("meanflow", "alphaflow") else 1
-        self.network.__post_init__()
+        # one source of truth for what both the policy and the network need; a copy, so that a NetworkConfig
+        # shared by several policy configs is never changed behind their back
+        self.network = dataclasses.replace(self.network, fusion=self.fusion, n_obs_steps=self.n_obs_steps,
+                                           n_times=2 if self.method in ("meanflow", "alphaflow") else 1)
 
     @property
     def steps(self) -> int:

@@ -130,12 +130,17 @@ def brdf_lut() -> np.ndarray:
     return lut
 
 
-def install_brdf_lut(camera) -> None:
-    """Give a ``sapien.render.RenderCameraComponent`` (already in a scene) the precomputed BRDF table."""
+@lru_cache(maxsize=1)
+def _brdf_texture():
+    """One device texture per process, shared by every camera (a 4 MB upload, not one per camera)."""
     import sapien
 
-    texture = sapien.render.RenderTexture(brdf_lut(), 2, "r32g32b32a32sfloat", 1, "linear", "edge")
-    camera.set_texture("BRDFLUT", texture)
+    return sapien.render.RenderTexture(brdf_lut(), 2, "r32g32b32a32sfloat", 1, "linear", "edge")
+
+
+def install_brdf_lut(camera) -> None:
+    """Give a ``sapien.render.RenderCameraComponent`` (already in a scene) the precomputed BRDF table."""
+    camera.set_texture("BRDFLUT", _brdf_texture())
 
 
 _patched = False

@@ -127,7 +127,7 @@ def test_bad_observations_name_the_key(change, match):
 
 def test_cloud_without_colour_and_other_sizes():
     policy = tiny_policy(fusion="none")
-    out = policy.predict_action({k: v for k, v in observation(N=37, colour=False).items()})
+    out = policy.predict_action(observation(N=37, colour=False))
     assert out["action"].shape == (2, 8, 10) and out["action_pred"].shape == (2, 16, 10)
     cols = out["action"][..., 3:9].unflatten(-1, (2, 3))
     assert torch.allclose(cols.norm(dim=-1), torch.ones(2, 8, 2), atol=1e-5)
@@ -177,3 +177,12 @@ def test_tiny_training_run_drives_the_loss_down(method):
     after = held_out_loss()
     print(f"{method}: loss {before:.3f} -> {after:.3f}")
     assert after < 0.6 * before  # an untrained or gradient-less policy stays near 1.0x
+
+
+def test_policy_config_never_changes_a_shared_network_config():
+    net = NetworkConfig(**TINY)
+    a = E3FlowConfig(network=net, method="meanflow", fusion="none")
+    b = E3FlowConfig(network=net, method="rectified_flow", fusion="cat")
+    assert (a.network.n_times, a.network.fusion) == (2, "none")
+    assert (b.network.n_times, b.network.fusion) == (1, "cat")
+    assert (net.n_times, net.fusion) == (1, "fem")
