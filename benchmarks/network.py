@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/network.py [--threads N] [--repeats R] [--device cpu|cuda]
 
 The encoder figure is one observation (n_obs_steps clouds of 1024 points and wrist images), which runs once
-per action chunk; the U-Net figure is one denoising call (horizon 16). Multiply-accumulates are counted by
+per action chunk; the U-Net figure is one denoising call (horizon 16), with the condition's FiLM terms
+prepared once per chunk beforehand. Multiply-accumulates are counted by
 torch's FlopCounterMode (matmuls and convolutions; elementwise work is not counted), GFLOP/s = 2 * MAC / s.
 """
 
@@ -71,10 +72,11 @@ def main() -> None:
         obs = {k: v.to(dev) for k, v in observation(cfg).items()}
         with torch.inference_mode():
             cond = net.encode(**obs)
+            prepared = net.prepare(cond)  # once per chunk, so not part of a denoising call
             x, t = torch.randn(1, 16, 9, 3, device=dev), torch.rand(1, 1, device=dev)
             parts = {
                 "encoder": (lambda: net.encode(**obs), [net.points, net.image, net.fusion]),
-                "unet": (lambda: net.denoise(x, t, cond), [net.unet]),
+                "unet": (lambda: net.denoise(x, t, prepared=prepared), [net.unet]),
             }
             for part, (fn, modules) in parts.items():
                 seconds = timed(fn, args.repeats, dev)

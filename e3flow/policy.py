@@ -148,8 +148,12 @@ class E3FlowPolicy(nn.Module):
 
     # ---- inference ---------------------------------------------------------------------------------------
     def _model(self, cond):
+        """The method's model(x, t) on 10-D actions; the condition's FiLM terms are computed here, once."""
+        prepared = self.network.prepare(cond)
+
         def velocity(x, t):
-            return irreps_to_action(self.network.denoise(action_to_irreps(x, self.config.network.lmax), t, cond))
+            x = action_to_irreps(x, self.config.network.lmax)
+            return irreps_to_action(self.network.denoise(x, t, prepared=prepared))
         return velocity
 
     def _device_dtype(self, obs):

@@ -167,16 +167,16 @@ def test_proprio_and_actions_rotate_as_vectors():
 
 
 def test_efilm_equivariant_and_keeps_sign_of_scalars():
-    film = randomise(EFiLM(LMAX, 6, 5))
-    h, cond = torch.randn(2, 8, 9, 5), torch.randn(2, 9, 6)
-    y = film(h, cond)
+    film = randomise(EFiLM(LMAX, 6, 4, 5))
+    h, cond, time = torch.randn(2, 8, 9, 5), torch.randn(2, 9, 6), torch.randn(2, 4)
+    y = film(h, film.modulation(cond), time)
     for _ in range(3):
         Dg = D(o3.rand_matrix())
-        assert rel_err(film(Dg @ h, Dg @ cond), Dg @ y) < TOL
+        assert rel_err(film(Dg @ h, film.modulation(Dg @ cond), time), Dg @ y) < TOL
     # l = 0 is gamma * h + beta: flipping h0 changes the output (gamma * |h| + beta would not)
     h_flip = h.clone()
     h_flip[:, :, 0] *= -1
-    assert (film(h_flip, cond)[:, :, 0] - y[:, :, 0]).abs().max() > 1e-3
+    assert (film(h_flip, film.modulation(cond), time)[:, :, 0] - y[:, :, 0]).abs().max() > 1e-3
 
 
 def small_unet():
@@ -188,6 +188,7 @@ def test_unet_equivariant():
     x, t, cond = torch.randn(2, 16, 9, 3), torch.rand(2, 1), torch.randn(2, 9, 6)
     y = unet(x, t, cond)
     assert y.shape == x.shape
+    assert torch.equal(unet(x, t, prepared=unet.prepare(cond)), y)  # the per-chunk cache is the same function
     for _ in range(3):
         Dg = D(o3.rand_matrix())
         assert rel_err(unet(Dg @ x, t, Dg @ cond), Dg @ y) < TOL

@@ -2,7 +2,8 @@
 
     net = E3FlowNetwork(NetworkConfig.preset("paper"))
     cond = net.encode(point_cloud, image, eef_pos, eef_rot, gripper, center)   # once per action chunk
-    v = net.denoise(x, t, cond)                                                 # every flow / diffusion step
+    prepared = net.prepare(cond)                                                # once per action chunk
+    v = net.denoise(x, t, prepared=prepared)                                    # every flow / diffusion step
 
 Shapes (To = n_obs_steps, T = horizon, n = (lmax+1)^2): point_cloud (B, To, N, 3|6), image (B, To, 3, H, W) in
 [-1, 1] or None, eef_pos (B, To, 3), eef_rot (B, To, 3, 3), gripper (B, To, 2), center (B, 3); cond
@@ -77,9 +78,11 @@ class NetworkConfig:
         """'paper': the predecessor's sizes; 'cpu': small enough for tests and training on 2 CPU cores."""
         presets = {
             "paper": {},
-            "cpu": dict(encoder_channels=(8, 16, 16, 32, 32), encoder_points=(512, 256, 128, 64, 32),
+            # cpu: per-op overhead, not arithmetic, bounds small layers on 2 cores, so fewer points in the
+            # first (most numerous) level and two U-Net levels instead of three (RF-10 0.28 s -> 0.14 s).
+            "cpu": dict(encoder_channels=(8, 16, 16, 32, 32), encoder_points=(256, 128, 64, 32, 16),
                         visual_dim=32, radial_basis=32, image_width=16, image_dim=32,
-                        unet_down_dims=(32, 64, 128), time_dim=32),
+                        unet_down_dims=(32, 64), time_dim=32),
         }
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
@@ -126,6 +129,11 @@ class E3FlowNetwork(nn.Module):
         cond = torch.cat([f, proprio], dim=-1)  # (B, To, n, C + 4)
         return cond.transpose(1, 2).flatten(2)
 
-    def denoise(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """x (B, T, n, 3), t (B, n_times) in [0, 1], cond (B, n, C_cond) -> (B, T, n, 3)."""
-        return self.unet(x, t, cond)
+    def prepare(self, cond: torch.Tensor) -> list[torch.Tensor]:
+        """The condition's FiLM modulations for every U-Net block: computed once per chunk, reused each step."""
+        return self.unet.prepare(cond)
+
+    def denoise(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
+                prepared: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """x (B, T, n, 3), t (B, n_times) in [0, 1], cond (B, n, C_cond) or prepare(cond) -> (B, T, n, 3)."""
+        return self.unet(x, t, cond, prepared)

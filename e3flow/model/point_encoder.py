@@ -110,7 +110,8 @@ class GaussianBasis(nn.Module):
         self.width = cutoff / (num - 1)
 
     def forward(self, d: torch.Tensor) -> torch.Tensor:
-        return torch.exp(-0.5 * ((d.unsqueeze(-1) - self.centres) / self.width) ** 2)
+        # clamped: far-away centres would otherwise give denormal floats, which made exp 10x slower on CPU
+        return torch.exp((-0.5 * ((d.unsqueeze(-1) - self.centres) / self.width) ** 2).clamp(min=-30.0))
 
 
 class EdgeAttention(nn.Module):

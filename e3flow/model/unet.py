@@ -12,7 +12,7 @@ import math
 import torch
 from torch import nn
 
-from e3flow.model.irreps import DegreeLinear, EquivariantLayerNorm, GateActivation, degree_slice, num_coefficients
+from e3flow.model.irreps import DegreeLinear, EquivariantLayerNorm, GateActivation, degree_slice
 
 
 class DegreeConv1d(nn.Module):
@@ -40,21 +40,29 @@ class DegreeConv1d(nn.Module):
 
 
 class EFiLM(nn.Module):
-    """Equivariant FiLM from a global irreps condition.
+    """Equivariant FiLM from a global irreps condition and the invariant time embedding.
 
     l = 0: gamma * h + beta (keeps the sign of h). l >= 1: (gamma_l . h_l) h_l / |h_l| + beta_l, the paper's
-    formula, with gamma_l, beta_l produced from the condition by an equivariant per-degree linear map.
+    formula, with gamma_l, beta_l produced from the condition by an equivariant per-degree linear map. The time
+    is invariant, so it only adds to gamma_0, beta_0. The condition's part depends on the observation alone and
+    is computed once per action chunk (:meth:`modulation`), the time's part at every step.
     """
 
-    def __init__(self, lmax: int, c_cond: int, channels: int, eps: float = 1e-6):
+    def __init__(self, lmax: int, c_cond: int, time_dim: int, channels: int, eps: float = 1e-6):
         super().__init__()
         self.lmax, self.channels, self.eps = lmax, channels, eps
         self.linear = DegreeLinear(lmax, c_cond, 2 * channels)
+        self.time_linear = nn.Linear(time_dim, 2 * channels)
 
-    def forward(self, h: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """h (B, T, n, C), cond (B, n, C_cond) -> (B, T, n, C)."""
-        gamma, beta = self.linear(cond).unsqueeze(1).chunk(2, dim=-1)
-        out = [gamma[:, :, :1] * h[:, :, :1] + beta[:, :, :1]]
+    def modulation(self, cond: torch.Tensor) -> torch.Tensor:
+        """cond (B, n, C_cond) -> the observation's part of (gamma, beta), (B, n, 2C)."""
+        return self.linear(cond)
+
+    def forward(self, h: torch.Tensor, modulation: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
+        """h (B, T, n, C), modulation (B, n, 2C) from :meth:`modulation`, time (B, time_dim) -> (B, T, n, C)."""
+        gamma, beta = modulation.unsqueeze(1).chunk(2, dim=-1)
+        g0, b0 = (modulation[:, :1] + self.time_linear(time).unsqueeze(1)).unsqueeze(1).chunk(2, dim=-1)
+        out = [g0 * h[:, :, :1] + b0]
         for l in range(1, self.lmax + 1):
             s = degree_slice(l)
             hl = h[:, :, s]
@@ -80,15 +88,15 @@ class ConvBlock(nn.Module):
 class ResidualBlock(nn.Module):
     """ConvBlock -> EFiLM(cond) -> ConvBlock, plus a 1x1 per-degree projection of the input."""
 
-    def __init__(self, lmax: int, c_in: int, c_out: int, c_cond: int, kernel: int):
+    def __init__(self, lmax: int, c_in: int, c_out: int, c_cond: int, time_dim: int, kernel: int):
         super().__init__()
         self.block1 = ConvBlock(lmax, c_in, c_out, kernel)
-        self.film = EFiLM(lmax, c_cond, c_out)
+        self.film = EFiLM(lmax, c_cond, time_dim, c_out)
         self.block2 = ConvBlock(lmax, c_out, c_out, kernel)
         self.skip = DegreeLinear(lmax, c_in, c_out) if c_in != c_out else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        return self.block2(self.film(self.block1(x), cond)) + self.skip(x)
+    def forward(self, x: torch.Tensor, modulation: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
+        return self.block2(self.film(self.block1(x), modulation, time)) + self.skip(x)
 
 
 class TimeEmbedding(nn.Module):
@@ -125,43 +133,53 @@ class SphericalTemporalUNet(nn.Module):
         super().__init__()
         self.lmax = lmax
         self.time = TimeEmbedding(time_dim, n_times)
-        c_cond = cond_channels + time_dim
+        c_cond, td = cond_channels, time_dim
         dims = [action_channels, *down_dims]
         pairs = list(zip(dims[:-1], dims[1:]))
         self.down = nn.ModuleList()
         for i, (ci, co) in enumerate(pairs):
             last = i == len(pairs) - 1
             self.down.append(nn.ModuleList([
-                ResidualBlock(lmax, ci, co, c_cond, kernel), ResidualBlock(lmax, co, co, c_cond, kernel),
+                ResidualBlock(lmax, ci, co, c_cond, td, kernel), ResidualBlock(lmax, co, co, c_cond, td, kernel),
                 nn.Identity() if last else DegreeConv1d(lmax, co, co, 3, stride=2),
             ]))
         mid = down_dims[-1]
-        self.mid = nn.ModuleList([ResidualBlock(lmax, mid, mid, c_cond, kernel) for _ in range(2)])
+        self.mid = nn.ModuleList([ResidualBlock(lmax, mid, mid, c_cond, td, kernel) for _ in range(2)])
         self.up = nn.ModuleList()
         for ci, co in reversed(pairs[1:]):  # every up level doubles T back; the first skip is not reused
             self.up.append(nn.ModuleList([
-                ResidualBlock(lmax, 2 * co, ci, c_cond, kernel), ResidualBlock(lmax, ci, ci, c_cond, kernel),
+                ResidualBlock(lmax, 2 * co, ci, c_cond, td, kernel), ResidualBlock(lmax, ci, ci, c_cond, td, kernel),
                 DegreeConv1d(lmax, ci, ci, 3),
             ]))
         self.final = nn.Sequential(ConvBlock(lmax, down_dims[0], down_dims[0], kernel),
                                    DegreeLinear(lmax, down_dims[0], action_channels))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def _residual_blocks(self) -> list[ResidualBlock]:
+        """Every residual block, in the order forward() calls them."""
+        blocks = [b for level in self.down for b in level[:2]] + list(self.mid)
+        return blocks + [b for level in self.up for b in level[:2]]
+
+    def prepare(self, cond: torch.Tensor) -> list[torch.Tensor]:
+        """The observation's FiLM modulation of every block, computed once per chunk. cond (B, n, C_cond)."""
+        return [block.film.modulation(cond) for block in self._residual_blocks()]
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None = None,
+                prepared: list[torch.Tensor] | None = None) -> torch.Tensor:
+        """x (B, T, n, C_act), t (B, n_times), and either cond (B, n, C_cond) or ``prepare(cond)``."""
         factor = 2 ** (len(self.down) - 1)
         if x.shape[1] % factor:
             raise ValueError(f"sequence length {x.shape[1]} must be divisible by {factor} for this U-Net")
+        mods = iter(prepared if prepared is not None else self.prepare(cond))
         emb = self.time(t)
-        extra = cond.new_zeros(cond.shape[0], num_coefficients(self.lmax), emb.shape[-1])
-        extra[:, 0] = emb
-        cond = torch.cat([cond, extra], dim=-1)  # the time is one more set of invariant channels
         skips = []
         for res1, res2, downsample in self.down:
-            x = res2(res1(x, cond), cond)
+            x = res2(res1(x, next(mods), emb), next(mods), emb)
             skips.append(x)
             x = downsample(x)
         for block in self.mid:
-            x = block(x, cond)
+            x = block(x, next(mods), emb)
         for res1, res2, upsample in self.up:
             x = torch.cat([x, skips.pop()], dim=-1)
-            x = upsample(res2(res1(x, cond), cond).repeat_interleave(2, dim=1))
+            x = res2(res1(x, next(mods), emb), next(mods), emb)
+            x = upsample(x.repeat_interleave(2, dim=1))
         return self.final(x)
