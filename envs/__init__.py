@@ -8,3 +8,5 @@ from e3flow.rendering import ensure_vulkan_driver, patch_maniskill_cameras
 
 ensure_vulkan_driver()
 patch_maniskill_cameras()
+
+from envs import piper  # noqa: E402,F401  (registers the ``piper`` agent)
