@@ -10,3 +10,4 @@ ensure_vulkan_driver()
 patch_maniskill_cameras()
 
 from envs import piper  # noqa: E402,F401  (registers the ``piper`` agent)
+from envs import tasks  # noqa: E402,F401  (registers StackBlocks-v1, ...)

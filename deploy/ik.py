@@ -1,0 +1,97 @@
+"""Inverse kinematics of the PIPER's TCP with pytorch-kinematics: a chunk of 10-D poses -> joint waypoints.
+
+    ik = PiperIK()
+    result = ik.solve(actions, q_seed)          # actions (T, 10) or (T, 4, 4); q_seed (6,) the current joints
+    if not result.ok: print(result.message)     # which step is unreachable and by how much; do not execute
+
+Every waypoint starts from the current joints (one batched solve), stays inside the joint limits, and the chunk
+is rejected when consecutive waypoints jump further than ``max_step`` (a branch flip).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytorch_kinematics as pk
+import torch
+
+from e3flow.policy import gram_schmidt
+from robots.piper import PIPER_DIR
+
+URDF = PIPER_DIR / "piper.urdf"
+
+
+def action_to_matrix(action: np.ndarray | torch.Tensor) -> torch.Tensor:
+    """10-D actions (..., 10) [position, column 1, column 2, gripper] -> homogeneous TCP poses (..., 4, 4)."""
+    a = torch.as_tensor(action, dtype=torch.float64)
+    cols = gram_schmidt(a[..., 3:9])
+    c1, c2 = cols[..., :3], cols[..., 3:]
+    T = torch.zeros(*a.shape[:-1], 4, 4, dtype=torch.float64)
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2] = c1, c2, torch.linalg.cross(c1, c2)
+    T[..., :3, 3] = a[..., :3]
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def matrix_to_action(T: np.ndarray | torch.Tensor, gripper) -> np.ndarray:
+    """Poses (..., 4, 4) and gripper values (...) -> 10-D actions (..., 10)."""
+    T = np.asarray(T)
+    return np.concatenate([T[..., :3, 3], T[..., :3, 0], T[..., :3, 1], np.asarray(gripper)[..., None]], -1)
+
+
+@dataclass
+class IKResult:
+    q: np.ndarray  # (T, 6) joint waypoints
+    pos_err: np.ndarray  # (T,) metres
+    rot_err: np.ndarray  # (T,) radians
+    ok: bool
+    message: str
+
+
+class PiperIK:
+    def __init__(self, pos_tolerance: float = 5e-4, rot_tolerance: float = np.radians(0.3),
+                 max_step: float = 0.6, max_iterations: int = 60):
+        self.chain = pk.build_serial_chain_from_urdf(URDF.read_bytes(), "tcp").to(dtype=torch.float64)
+        self.limits = torch.tensor(self.chain.get_joint_limits(), dtype=torch.float64).T  # (6, 2)
+        self.pos_tolerance, self.rot_tolerance, self.max_step = pos_tolerance, rot_tolerance, max_step
+        self.max_iterations = max_iterations
+
+    def forward(self, q) -> np.ndarray:
+        """Joint vectors (..., 6) -> TCP poses (..., 4, 4) in the base frame."""
+        q = torch.as_tensor(q, dtype=torch.float64)
+        return self.chain.forward_kinematics(q.reshape(-1, 6)).get_matrix().reshape(*q.shape[:-1], 4, 4).numpy()
+
+    def pose_error(self, q, T_goal) -> tuple[np.ndarray, np.ndarray]:
+        """Position (m) and rotation (rad) error of FK(q) (..., 6) against goal poses (..., 4, 4)."""
+        T = self.forward(q)
+        pos = np.linalg.norm(T[..., :3, 3] - T_goal[..., :3, 3], axis=-1)
+        R = np.swapaxes(T[..., :3, :3], -1, -2) @ T_goal[..., :3, :3]
+        rot = np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
+        return pos, rot
+
+    def solve(self, poses, q_seed) -> IKResult:
+        """poses (T, 10) actions or (T, 4, 4) TCP poses in the base frame; q_seed (6,) current joints."""
+        poses = np.asarray(poses)
+        T = action_to_matrix(poses) if poses.shape[-1] == 10 else torch.as_tensor(poses, dtype=torch.float64)
+        seed = torch.as_tensor(q_seed, dtype=torch.float64).reshape(1, 6)
+        ik = pk.PseudoInverseIK(self.chain, joint_limits=self.limits, retry_configs=seed,
+                                pos_tolerance=self.pos_tolerance, rot_tolerance=self.rot_tolerance,
+                                max_iterations=self.max_iterations, early_stopping_any_converged=True,
+                                early_stopping_no_improvement=None, lr=0.5)
+        sol = ik.solve(pk.Transform3d(matrix=T))
+        lo, hi = self.limits.numpy().T
+        # the solver may overshoot a limit slightly: clamp, then judge the clamped joints by their own FK
+        q = np.clip(sol.solutions[:, 0].numpy(), lo, hi)
+        pos_err, rot_err = self.pose_error(q, T.numpy())
+        bad = np.flatnonzero((pos_err > self.pos_tolerance) | (rot_err > self.rot_tolerance))
+        if len(bad):
+            k = int(bad[0])
+            return IKResult(q, pos_err, rot_err, False, f"pose {k} of {len(q)} is unreachable: off by "
+                            f"{pos_err[k] * 1000:.1f} mm and {np.degrees(rot_err[k]):.2f} deg")
+        steps = np.abs(np.diff(np.concatenate([seed.numpy(), q]), axis=0)).max(axis=1)
+        if steps.max() > self.max_step:
+            k = int(steps.argmax())
+            return IKResult(q, pos_err, rot_err, False, f"pose {k} jumps {steps[k]:.2f} rad from the previous one "
+                            f"(more than {self.max_step}): a branch flip or an out-of-reach chunk")
+        return IKResult(q, pos_err, rot_err, True, "ok")
