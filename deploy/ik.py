@@ -70,20 +70,31 @@ class PiperIK:
         rot = np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1.0, 1.0))
         return pos, rot
 
-    def solve(self, poses, q_seed) -> IKResult:
-        """poses (T, 10) actions or (T, 4, 4) TCP poses in the base frame; q_seed (6,) current joints."""
+    def solve(self, poses, q_seed, extra_seeds=None) -> IKResult:
+        """poses (T, 10) actions or (T, 4, 4) TCP poses in the base frame; q_seed (6,) current joints.
+
+        ``extra_seeds`` (M, 6) adds starting points (e.g. for a reachability check far from the current joints);
+        per pose, the converged solution nearest to q_seed wins.
+        """
         poses = np.asarray(poses)
         T = action_to_matrix(poses) if poses.shape[-1] == 10 else torch.as_tensor(poses, dtype=torch.float64)
         seed = torch.as_tensor(q_seed, dtype=torch.float64).reshape(1, 6)
-        ik = pk.PseudoInverseIK(self.chain, joint_limits=self.limits, retry_configs=seed,
+        seeds = seed if extra_seeds is None else torch.cat([seed, torch.as_tensor(extra_seeds, dtype=torch.float64).reshape(-1, 6)])
+        ik = pk.PseudoInverseIK(self.chain, joint_limits=self.limits, retry_configs=seeds,
                                 pos_tolerance=self.pos_tolerance, rot_tolerance=self.rot_tolerance,
-                                max_iterations=self.max_iterations, early_stopping_any_converged=True,
+                                max_iterations=self.max_iterations, early_stopping_any_converged=extra_seeds is None,
                                 early_stopping_no_improvement=None, lr=0.5)
         sol = ik.solve(pk.Transform3d(matrix=T))
         lo, hi = self.limits.numpy().T
         # the solver may overshoot a limit slightly: clamp, then judge the clamped joints by their own FK
-        q = np.clip(sol.solutions[:, 0].numpy(), lo, hi)
-        pos_err, rot_err = self.pose_error(q, T.numpy())
+        cand = np.clip(sol.solutions.numpy(), lo, hi)  # (T, M, 6)
+        Tg = T.numpy()
+        pos_all, rot_all = self.pose_error(cand, np.broadcast_to(Tg[:, None], (*cand.shape[:2], 4, 4)))
+        converged = (pos_all <= self.pos_tolerance) & (rot_all <= self.rot_tolerance)
+        score = np.where(converged, np.abs(cand - seed.numpy()).max(-1), 1e3 + pos_all + rot_all)
+        best = score.argmin(1)
+        rows = np.arange(len(cand))
+        q, pos_err, rot_err = cand[rows, best], pos_all[rows, best], rot_all[rows, best]
         bad = np.flatnonzero((pos_err > self.pos_tolerance) | (rot_err > self.rot_tolerance))
         if len(bad):
             k = int(bad[0])

@@ -105,6 +105,7 @@ class PiperTwinEnv(BaseEnv):
         self.agent.robot.set_qvel(torch.zeros(1, 8))
         self.agent.robot.set_pose(Pose.create(self.base_pose))
         self._joint_target = READY_QPOS.copy()
+        self.ik_failures: list[tuple[int, str]] = []  # (step, message) of every pose the arm could not reach
         self._initialize_objects(options)
 
     def _initialize_objects(self, options: dict):
@@ -119,9 +120,16 @@ class PiperTwinEnv(BaseEnv):
         base_inv = np.linalg.inv(self.base_pose.to_transformation_matrix())
         T = base_inv @ action_to_matrix(a).numpy()
         result = self.ik.solve(T[None], self._joint_target)
+        if not result.ok:  # a second try from the ready pose too; the step limit still forbids jumps
+            result = self.ik.solve(T[None], self._joint_target, extra_seeds=READY_QPOS[None])
         self.last_ik = result
-        if result.ok:
+        # Near the edge of the workspace the solver can stall a little short of its tolerance: in the twin a
+        # pose within 1 cm / 5 deg (and no jump) is still tracked; the real-arm deploy path is strict.
+        close = result.pos_err[0] < 0.01 and result.rot_err[0] < math.radians(5) and "jumps" not in result.message
+        if result.ok or close:
             self._joint_target = result.q[0]
+        if not result.ok:
+            self.ik_failures.append((int(self._elapsed_steps[0]), result.message))
         return np.concatenate([self._joint_target, [a[9]]]).astype(np.float32)
 
     def _step_action(self, action):

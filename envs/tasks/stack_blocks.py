@@ -38,7 +38,7 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-@register_env("StackBlocks-v1", max_episode_steps=200)
+@register_env("StackBlocks-v1", max_episode_steps=300)
 class StackBlocksEnv(PiperTwinEnv):
     """Randomised per episode: slope angle 15-60 deg (rising away from the robot, so it faces the robot), slope
     position within 10 cm, slope yaw +-15 deg, the order of the blocks along the slope."""

@@ -1,0 +1,204 @@
+"""Scripted experts with privileged object poses, acting through the policy's 10-D pose interface.
+
+An expert is a generator of 10-D world-frame actions [position, rotation column 1, column 2, finger opening];
+``run_expert`` steps the environment with them and reports success. Grasp poses follow the object: the
+approach axis (tcp z) goes into the surface the object lies on, the fingers close across it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterator
+
+import numpy as np
+
+OPEN, CLOSED = 0.035, -0.005
+SPEED = 0.03  # m per 10 Hz step (0.3 m/s)
+TURN = math.radians(8)  # rad per step
+
+
+def pose_action(T: np.ndarray, gripper: float) -> np.ndarray:
+    return np.concatenate([T[:3, 3], T[:3, 0], T[:3, 1], [gripper]]).astype(np.float32)
+
+
+def frame(z_axis, y_hint, position) -> np.ndarray:
+    """A tcp pose with approach axis z and closing axis as close to y_hint as possible."""
+    z = np.asarray(z_axis, float) / np.linalg.norm(z_axis)
+    y = np.asarray(y_hint, float) - np.dot(y_hint, z) * z
+    y /= np.linalg.norm(y)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = np.cross(y, z), y, z, position
+    return T
+
+
+def _slerp_rotation(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
+    """Geodesic interpolation between rotations (Rodrigues)."""
+    dR = R0.T @ R1
+    angle = math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1))
+    if angle < 1e-9:
+        return R1
+    axis = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
+    if np.linalg.norm(axis) < 1e-9:  # 180 degrees: any perpendicular axis
+        axis = np.linalg.svd(dR - np.eye(3))[2][-1]
+    axis /= np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = s * angle
+    return R0 @ (np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K)
+
+
+def move(T0: np.ndarray, T1: np.ndarray, gripper: float) -> Iterator[np.ndarray]:
+    """Straight-line moves between tcp poses at the expert's speed."""
+    dist = np.linalg.norm(T1[:3, 3] - T0[:3, 3])
+    angle = math.acos(np.clip((np.trace(T0[:3, :3].T @ T1[:3, :3]) - 1) / 2, -1, 1))
+    n = max(1, math.ceil(max(dist / SPEED, angle / TURN)))
+    for i in range(1, n + 1):
+        s = i / n
+        T = np.eye(4)
+        T[:3, :3] = _slerp_rotation(T0[:3, :3], T1[:3, :3], s)
+        T[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
+        yield pose_action(T, gripper)
+
+
+def hold(T: np.ndarray, gripper: float, steps: int) -> Iterator[np.ndarray]:
+    for _ in range(steps):
+        yield pose_action(T, gripper)
+
+
+def align_to(R: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """R turned by the smallest rotation that makes its axis nearest to ``up`` (either sign) equal to ``up``."""
+    dots = R.T @ up
+    k = int(np.argmax(np.abs(dots)))
+    a = R[:, k] * np.sign(dots[k])
+    axis, c = np.cross(a, up), float(np.clip(a @ up, -1, 1))
+    if np.linalg.norm(axis) < 1e-9:
+        return R
+    axis /= np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    angle = math.acos(c)
+    return (np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K) @ R
+
+
+GRASP_BLENDS = [1.0, 0.85, 0.7, 0.55]  # approach = (1 - b) * table normal + b * surface normal, tried in order
+PRE_GRASP = 0.05  # m back along the approach before and after a grasp
+JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint (0.5 rad/s; the firmware allows 3)
+
+
+def via_joints(env, waypoints) -> Iterator[np.ndarray]:
+    """Go through tcp waypoints [(T_world, gripper, hold_steps)] by interpolating in joint space.
+
+    Each waypoint is solved once (from the previous solution, else from several seeds); the 10-D actions are
+    the forward kinematics of the interpolated joints, so every intermediate pose is reachable and consecutive
+    poses never change IK branch.
+    """
+    u = env.unwrapped
+    base = u.base_pose.to_transformation_matrix()
+    base_inv = np.linalg.inv(base)
+    q = u._joint_target.copy()
+    for T_world, gripper, hold_steps in waypoints:
+        T = base_inv @ T_world
+        result = u.ik.solve(T[None], q)
+        if not result.ok:
+            result = u.ik.solve(T[None], q, extra_seeds=_SEEDS)
+        q_next = result.q[0]
+        n = max(1, math.ceil(np.abs(q_next - q).max() / JOINT_SPEED))
+        for i in range(1, n + 1 + hold_steps):
+            qi = q + (q_next - q) * min(i, n) / n
+            yield pose_action(base @ u.ik.forward(qi), gripper)
+        q = q_next
+
+
+def pick_and_place(env, block, T_grasp, approach, place_at, up) -> Iterator[np.ndarray]:
+    """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
+    then set it down upright with its centre at ``place_at()`` (called after the lift), release and back off.
+
+    The place pose is computed from where the block actually sits in the hand, so the block, not the tcp,
+    lands on the target. Heights stay low: with J5 limited to +-70 deg the PIPER points straight down only
+    below about 8 cm.
+    """
+    u = env.unwrapped
+    pre = T_grasp.copy()
+    pre[:3, 3] += PRE_GRASP * np.asarray(approach)
+    lift = T_grasp.copy()
+    lift[:3, 3] += 0.03 * np.asarray(approach) + 0.03 * up
+    yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, 0), (T_grasp, CLOSED, 5), (lift, CLOSED, 0)])
+    in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
+    T_block = np.eye(4)
+    T_block[:3, :3] = align_to(block.pose.to_transformation_matrix()[0].cpu().numpy()[:3, :3], up)
+    T_block[:3, 3] = place_at()
+    T_place = T_block @ np.linalg.inv(in_hand)
+    above, retreat = T_place.copy(), T_place.copy()
+    above[:3, 3] += 0.025 * up
+    retreat[:3, 3] += 0.025 * up
+    yield from via_joints(env, [(above, CLOSED, 0), (T_place, CLOSED, 0), (T_place, OPEN, 4), (retreat, OPEN, 0)])
+
+
+_SEEDS = np.random.default_rng(0).uniform([-1.5, 0.3, -2.5, -1.5, -1.2, -1.5], [1.5, 2.8, -0.3, 1.5, 1.2, 1.5], (8, 6))
+
+
+def reachable(env, T_world: np.ndarray) -> bool:
+    """Whether the IK reaches a world-frame tcp pose (from the current joints or a few fixed seeds)."""
+    from envs.piper import READY_QPOS
+
+    u = env.unwrapped
+    T = np.linalg.inv(u.base_pose.to_transformation_matrix()) @ T_world
+    return u.ik.solve(T[None], u._joint_target, extra_seeds=np.vstack([READY_QPOS, _SEEDS])).ok
+
+
+def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.ndarray, np.ndarray]:
+    """A reachable grasp pose and its approach direction (unit, pointing out of the surface).
+
+    The fingers close on the faces along ``closing_hint``; the approach starts along the surface normal and
+    leans towards straight down when that is out of reach (the PIPER's J5 stops at +-70 deg, so near the table
+    a tool leaning more than about 30 deg from vertical is out of reach). A block whose closing faces are not
+    vertical slips out of a straight-down grasp, so the lean stays partial.
+    Returns (T_grasp, approach).
+    """
+    n = np.asarray(out_of_surface, float)
+    for blend in GRASP_BLENDS:
+        a = (1 - blend) * np.asarray(up, float) + blend * n
+        a /= np.linalg.norm(a)
+        T = frame(-a, closing_hint, position)
+        pre = T.copy()
+        pre[:3, 3] += PRE_GRASP * a
+        if reachable(env, T) and reachable(env, pre):
+            return T, a
+    return frame(-n, closing_hint, position), n  # let the episode fail visibly: the IK reports how far it is off
+
+
+def stack_blocks_expert(env) -> Iterator[np.ndarray]:
+    """StackBlocks-v1: the red block from the slope to a free spot on the table, then the green one onto it."""
+    from envs.tasks.stack_blocks import BLOCK
+
+    u = env.unwrapped
+    tilt = u.base_pose.to_transformation_matrix()
+    up = tilt[:3, 2]  # the table's normal
+    normal = tilt[:3, :3] @ u.slope_R[:, 2]  # out of the slope
+    side = -1.0 if u.slope_p[1] >= 0 else 1.0
+    spot = (tilt @ np.array([0.22, 0.17 * side, BLOCK / 2 + 0.002, 1.0]))[:3]
+    targets = [lambda: spot, lambda: u.block_poses()[0][:3, 3] + up * (BLOCK + 0.003)]
+    for block, place_at in zip(u.blocks, targets):
+        pose = block.pose.to_transformation_matrix()[0].cpu().numpy()  # read when this pick starts
+        y_hint = pose[:3, 1] if abs(pose[:3, 1] @ normal) < 0.7 else pose[:3, 0]
+        y_hint = y_hint if y_hint @ tilt[:3, 1] >= 0 else -y_hint
+        T_grasp, approach = grasp_frame(env, pose[:3, 3], normal, y_hint, up)
+        yield from pick_and_place(env, block, T_grasp, approach, place_at, up)
+    yield from hold(u.tcp_matrix(), OPEN, 5)
+
+
+EXPERTS = {"StackBlocks-v1": stack_blocks_expert}
+
+
+def run_expert(env, seed: int, on_step=None) -> tuple[bool, list[np.ndarray]]:
+    """Reset with ``seed``, follow the task's expert; returns (success, actions). ``on_step(obs, action)``."""
+    obs, _ = env.reset(seed=seed)
+    expert = EXPERTS[env.unwrapped.spec.id](env)
+    actions, success = [], False
+    for action in expert:
+        if on_step is not None:
+            on_step(obs, action)
+        obs, _, terminated, truncated, info = env.step(action)
+        actions.append(action)
+        success = bool(info["success"][0])
+        if success or bool(truncated):
+            break
+    return success, actions
