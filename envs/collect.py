@@ -1,14 +1,31 @@
 """Collect scripted demonstrations on the twin tasks into a robomimic/MimicGen-layout hdf5 file.
 
-    python envs/collect.py --task stack_blocks --num-demos 50 --out data/stack_blocks.hdf5
+    python envs/collect.py --task stack_blocks --num-demos 50 --out data/stack_blocks.hdf5 [--workers 2]
+
+Episodes run from seeds S, S+1, ...; only successful ones are kept, the first ``--num-demos`` in seed order, so
+the file does not depend on ``--workers``. Each finished episode is saved at once under ``OUT.parts/``; an
+interrupted run continues from there when re-run with the same arguments, and OUT itself appears only when
+complete (written to a temporary file, then renamed).
+
+Layout: ``data`` attrs env_args (JSON), total, num_attempts; ``data/demo_i`` attrs seed, num_samples;
+``data/demo_i/actions`` (T, 10) float32; ``data/demo_i/obs/{point_cloud (T, 1024, 6) float32,
+robot0_eye_in_hand_image (T, 84, 84, 3) uint8, robot0_eef_pos (T, 3), robot0_eef_quat (T, 4),
+robot0_gripper_qpos (T, 2)}``; ``mask/train``, ``mask/valid`` (names of demos).
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
+import json
+import multiprocessing as mp
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
+
+import numpy as np
 
 #: CLI task name -> registered ManiSkill env id (the paper's four real-world tasks).
 TASKS = {
@@ -17,6 +34,9 @@ TASKS = {
     "stack_blocks": "StackBlocks-v1",
     "assembly": "Assembly-v1",
 }
+OBS_KEYS = ("point_cloud", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+FORMAT_VERSION = 1
+MAX_ATTEMPTS_PER_DEMO = 20
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,15 +64,181 @@ def check_output_path(path: Path) -> None:
         raise SystemExit(f"--out {path}: folder {parent} is not writable")
 
 
+def env_args(task: str, tilt_deg: float) -> dict:
+    """What a reader needs to rebuild the environment (robomimic's ``env_args``)."""
+    import mani_skill
+
+    from envs.twin import CONTROL_FREQ, HEAD_EYE, HEAD_K, HEAD_SIZE, HEAD_TARGET, SIM_FREQ
+
+    return {"env_name": TASKS[task], "task": task, "type": "maniskill_piper_twin", "format_version": FORMAT_VERSION,
+            "env_version": mani_skill.__version__,
+            "env_kwargs": {"tilt_deg": tilt_deg, "action_mode": "pose", "control_freq": CONTROL_FREQ,
+                           "sim_freq": SIM_FREQ, "robot": "piper",
+                           "action": "10-D absolute tcp pose: position, rotation column 1, column 2, finger opening (m)",
+                           "head_camera": {"size": list(HEAD_SIZE), "K": np.asarray(HEAD_K).tolist(),
+                                           "eye": HEAD_EYE, "target": HEAD_TARGET},
+                           "hand_camera": {"size": [84, 84], "fov_deg": 58.0}}}
+
+
+# ---- one episode (runs in worker processes) -------------------------------------------------------------------
+_ENV = None
+
+
+def _init_worker(env_id: str, tilt_deg: float) -> None:
+    global _ENV
+    import torch
+
+    torch.set_num_threads(1)
+    import gymnasium as gym
+
+    import envs  # noqa: F401  (Vulkan driver, BRDF table, registrations)
+
+    _ENV = gym.make(env_id, tilt_deg=tilt_deg)
+
+
+def _atomic_savez(path: Path, **arrays) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
+    """Run the expert from ``seed``; save the episode under parts_dir. Returns (seed, success, steps)."""
+    seed, parts_dir = job
+    from envs.experts import run_expert
+
+    frames = {k: [] for k in OBS_KEYS}
+
+    def record(obs, action):
+        for k in OBS_KEYS:
+            frames[k].append(obs[k][0].numpy())
+
+    success, actions = run_expert(_ENV, seed, on_step=record)
+    path = Path(parts_dir) / f"seed_{seed:07d}.npz"
+    if success:
+        _atomic_savez(path, success=True, actions=np.asarray(actions, np.float32),
+                      **{k: np.stack(v) for k, v in frames.items()})
+    else:
+        _atomic_savez(path, success=False, steps=len(actions))
+    return seed, success, len(actions)
+
+
+# ---- the run --------------------------------------------------------------------------------------------------
+def _parts_dir(args) -> Path:
+    parts = args.out.with_name(args.out.name + ".parts")
+    settings = {"task": args.task, "seed": args.seed, "tilt_deg": args.tilt_deg, "format_version": FORMAT_VERSION}
+    meta = parts / "settings.json"
+    if parts.exists() and meta.is_file():
+        old = json.loads(meta.read_text())
+        if old != settings:
+            raise SystemExit(f"{parts} holds an unfinished run with other settings {old}; remove it or re-run "
+                             f"with those settings")
+    parts.mkdir(parents=True, exist_ok=True)
+    meta.write_text(json.dumps(settings))
+    return parts
+
+
+def _finished(parts: Path) -> dict[int, bool]:
+    done = {}
+    for f in parts.glob("seed_*.npz"):
+        if f.name.endswith(".tmp.npz"):
+            continue
+        with np.load(f) as z:
+            done[int(f.stem.split("_")[1])] = bool(z["success"])
+    return done
+
+
+def write_dataset(out: Path, parts: Path, seeds: list[int], attempts: int, meta: dict) -> None:
+    """Assemble the kept episodes into OUT (temporary file, then rename)."""
+    import h5py
+
+    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            data = f.create_group("data")
+            total = 0
+            names = []
+            for i, seed in enumerate(seeds):
+                with np.load(parts / f"seed_{seed:07d}.npz") as z:
+                    g = data.create_group(f"demo_{i}")
+                    g.attrs["seed"], g.attrs["num_samples"] = seed, len(z["actions"])
+                    g.create_dataset("actions", data=z["actions"].astype(np.float32))
+                    for k in OBS_KEYS:
+                        arr = z[k].astype(np.uint8 if k == "robot0_eye_in_hand_image" else np.float32)
+                        g.create_dataset(f"obs/{k}", data=arr, compression="lzf", chunks=True)
+                    total += len(z["actions"])
+                names.append(f"demo_{i}")
+            data.attrs["env_args"] = json.dumps(meta)
+            data.attrs["total"], data.attrs["num_attempts"] = total, attempts
+            n_valid = max(1, round(0.1 * len(names))) if len(names) > 1 else 0
+            f.create_dataset("mask/train", data=np.array(names[: len(names) - n_valid], dtype="S"))
+            f.create_dataset("mask/valid", data=np.array(names[len(names) - n_valid:], dtype="S"))
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; the dataset is an ordinary file
+        os.replace(tmp, out)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def collect(args) -> dict:
+    from tqdm import tqdm
+
+    import envs  # noqa: F401
+
+    env_id = TASKS[args.task]
+    parts = _parts_dir(args)
+    done = _finished(parts)
+    max_attempts = MAX_ATTEMPTS_PER_DEMO * args.num_demos
+
+    def kept(results):
+        return sorted(s for s, ok in results.items() if ok)[: args.num_demos]
+
+    bar = tqdm(total=args.num_demos, desc=f"collect {args.task}", unit="demo")
+    bar.update(min(len(kept(done)), args.num_demos))
+    seeds = (s for s in itertools.count(args.seed) if s not in done)
+    if len(kept(done)) < args.num_demos:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(env_id, args.tilt_deg)) as pool:
+            for seed, ok, _ in pool.imap(_episode, ((s, str(parts)) for s in seeds)):
+                done[seed] = ok
+                bar.update(int(ok))
+                n = len(done)
+                bar.set_postfix(success=f"{sum(done.values())}/{n} ({100 * sum(done.values()) / n:.0f}%)")
+                if len(kept(done)) >= args.num_demos:
+                    pool.terminate()
+                    break
+                if n - sum(done.values()) > max_attempts:
+                    raise SystemExit(f"the {env_id} expert failed {n - sum(done.values())} times; giving up")
+    bar.close()
+    chosen = kept(done)
+    # attempts = every seed up to the last kept one (later seeds may have run in parallel; they do not count)
+    attempts = sum(1 for s in done if s <= chosen[-1])
+    write_dataset(args.out, parts, chosen, attempts, env_args(args.task, args.tilt_deg))
+    shutil.rmtree(parts)
+    summary = {"out": str(args.out), "demos": len(chosen), "attempts": attempts,
+               "success_rate": len(chosen) / attempts}
+    print(json.dumps(summary))
+    return summary
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.num_demos < 1 or args.workers < 1:
         raise SystemExit("--num-demos and --workers must be >= 1")
     check_output_path(args.out)
-    import envs  # noqa: F401  (Vulkan driver, BRDF table)
+    env_id = TASKS[args.task]
+    import envs  # noqa: F401
+    from envs.experts import EXPERTS
 
-    print(f"envs/collect.py: the {TASKS[args.task]} expert is not built yet (issues 6-7)", file=sys.stderr)
-    return 2
+    if env_id not in EXPERTS:
+        raise SystemExit(f"--task {args.task}: the {env_id} twin and its expert are not built yet "
+                         f"(available: {sorted(k for k, v in TASKS.items() if v in EXPERTS)})")
+    collect(args)
+    return 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,96 @@
+"""envs/collect.py: the file layout, replay from the recorded seed, resuming after an interruption."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+
+import envs  # noqa: F401
+
+ROOT = Path(__file__).resolve().parents[1]
+SEED = 11  # seeds 11 and 12 are two consecutive expert successes (slopes of 23 and 22 degrees)
+OBS = {"point_cloud": ((1024, 6), np.float32), "robot0_eye_in_hand_image": ((84, 84, 3), np.uint8),
+       "robot0_eef_pos": ((3,), np.float32), "robot0_eef_quat": ((4,), np.float32),
+       "robot0_gripper_qpos": ((2,), np.float32)}
+
+
+def collect(out, *extra, wait=True):
+    cmd = [sys.executable, "envs/collect.py", "--task", "stack_blocks", "--num-demos", "2", "--seed", str(SEED),
+           "--out", str(out), *extra]
+    if not wait:
+        return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("collect") / "stack_blocks.hdf5"
+    # interrupt the first run once its first episode is saved, then re-run with the same arguments
+    proc = collect(out, wait=False)
+    parts = out.with_name(out.name + ".parts")
+    deadline = time.time() + 300
+    while time.time() < deadline and not list(parts.glob("seed_*[0-9].npz")):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = sorted(parts.glob("seed_*[0-9].npz"))
+    assert first and not out.exists(), "the interrupted run must leave no output file"
+    saved = {p.name: np.load(p)["success"].item() for p in first}
+    res = collect(out)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return out, saved, json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def test_layout(dataset):
+    out, _, summary = dataset
+    assert summary["demos"] == 2 and not out.with_name(out.name + ".parts").exists()
+    with h5py.File(out) as f:
+        data = f["data"]
+        env_args = json.loads(data.attrs["env_args"])
+        assert env_args["env_name"] == "StackBlocks-v1" and env_args["env_kwargs"]["control_freq"] == 10
+        assert list(data) == ["demo_0", "demo_1"] and data.attrs["num_attempts"] == 2
+        total = 0
+        for name in data:
+            g = data[name]
+            T = g.attrs["num_samples"]
+            total += T
+            assert g["actions"].shape == (T, 10) and g["actions"].dtype == np.float32
+            assert sorted(g["obs"]) == sorted(OBS)
+            for key, (shape, dtype) in OBS.items():
+                assert g["obs"][key].shape == (T, *shape) and g["obs"][key].dtype == dtype, key
+        assert data.attrs["total"] == total
+        assert [data[n].attrs["seed"] for n in data] == [SEED, SEED + 1]
+        assert list(f["mask/train"][:]) == [b"demo_0"] and list(f["mask/valid"][:]) == [b"demo_1"]
+
+
+def test_resume_kept_the_finished_episode(dataset):
+    out, saved, _ = dataset
+    assert f"seed_{SEED:07d}.npz" in saved  # the first episode survived the kill and was reused
+
+
+def test_replaying_the_actions_from_the_recorded_seed_succeeds(dataset):
+    out, _, _ = dataset
+    env = gym.make("StackBlocks-v1")
+    try:
+        with h5py.File(out) as f:
+            g = f["data/demo_1"]
+            obs, _ = env.reset(seed=int(g.attrs["seed"]))
+            np.testing.assert_array_equal(obs["point_cloud"][0].numpy(), g["obs/point_cloud"][0])
+            for a in g["actions"][:]:
+                obs, _, _, _, info = env.step(a)
+        assert bool(info["success"][0])
+    finally:
+        env.close()
+
+
+def test_unbuilt_task_is_refused_before_work(tmp_path):
+    res = subprocess.run([sys.executable, "envs/collect.py", "--task", "assembly", "--num-demos", "1", "--out",
+                          str(tmp_path / "a.hdf5")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert res.returncode != 0 and "not built yet" in res.stderr and not (tmp_path / "a.hdf5").exists()

@@ -1,0 +1,96 @@
+"""The twin tasks: gym.make with no arguments on a CPU machine, observations, seeded resets, tilt, pose actions."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import envs  # noqa: F401
+from envs.observation import build_point_cloud, depth_to_points, hand_image
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = gym.make("StackBlocks-v1")
+    yield e
+    e.close()
+
+
+def test_make_without_arguments_gives_the_policy_observation(env):
+    obs, _ = env.reset(seed=0)
+    shapes = {k: (tuple(v.shape), v.dtype) for k, v in obs.items()}
+    assert shapes == {"point_cloud": ((1, 1024, 6), torch.float32),
+                      "robot0_eye_in_hand_image": ((1, 84, 84, 3), torch.uint8),
+                      "robot0_eef_pos": ((1, 3), torch.float32), "robot0_eef_quat": ((1, 4), torch.float32),
+                      "robot0_gripper_qpos": ((1, 2), torch.float32)}
+    cloud = obs["point_cloud"][0].numpy()
+    assert cloud[:, :3].min(0)[2] >= 0.004 - 1e-6  # cropped above the table top
+    assert 0.0 <= cloud[:, 3:].min() and cloud[:, 3:].max() <= 1.0
+    blue = (cloud[:, 5] > cloud[:, 3] + 0.2) & (cloud[:, 5] > cloud[:, 4] + 0.1)
+    red = (cloud[:, 3] > cloud[:, 4] + 0.3) & (cloud[:, 3] > cloud[:, 5] + 0.3)
+    assert blue.sum() > 20 and red.sum() > 5  # the slope and the red block are in view
+    assert obs["robot0_eye_in_hand_image"].float().std() > 5
+    np.testing.assert_allclose(obs["robot0_gripper_qpos"][0].numpy(), [0.035, 0.035], atol=1e-3)
+
+
+def test_seeded_resets_are_exactly_reproducible(env):
+    a, _ = env.reset(seed=7)
+    env.step(env.unwrapped.tcp_matrix()[:3, [3, 0, 1]].T.reshape(-1).tolist() + [0.02])
+    b, _ = env.reset(seed=7)
+    c, _ = env.reset(seed=8)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert not torch.equal(a["point_cloud"], c["point_cloud"])
+
+
+def test_pose_actions_move_the_tcp_there(env):
+    env.reset(seed=1)
+    u = env.unwrapped
+    T = u.tcp_matrix()
+    target = np.array([0.28, 0.22, 0.08])  # clear of the slope and the blocks
+    action = np.concatenate([target, T[:3, 0], T[:3, 1], [0.01]])
+    for s in np.linspace(0, 1, 12)[1:]:  # small steps, as a policy's chunk moves
+        obs, *_ = env.step(np.concatenate([(1 - s) * T[:3, 3] + s * target, action[3:]]))
+    for _ in range(15):
+        obs, *_ = env.step(action)
+    np.testing.assert_allclose(obs["robot0_eef_pos"][0].numpy(), target, atol=3e-3)
+    np.testing.assert_allclose(obs["robot0_gripper_qpos"][0].numpy(), [0.01, 0.01], atol=2e-3)
+    assert u.ik_failures == []
+    far = action.copy()
+    far[:3] = [1.5, 0, 0.5]
+    env.step(far)
+    assert u.ik_failures and "unreachable" in u.ik_failures[-1][1]  # reported, and the arm holds still
+    np.testing.assert_allclose(u.tcp_matrix()[:3, 3], target, atol=3e-3)
+    with pytest.raises(ValueError, match="10 values"):
+        env.step(np.zeros(7))
+
+
+def test_tilt_rotates_table_robot_and_objects():
+    tilted = gym.make("StackBlocks-v1", tilt_deg=10.0)
+    try:
+        tilted.reset(seed=0)
+        u = tilted.unwrapped
+        R = u.agent.robot.pose.to_transformation_matrix()[0, :3, :3].numpy()
+        np.testing.assert_allclose(np.degrees(np.arctan2(R[0, 2], R[2, 2])), 10.0, atol=1e-4)
+        table_up = u.table.pose.to_transformation_matrix()[0, :3, 2].numpy()
+        np.testing.assert_allclose(table_up, [np.sin(np.radians(10)), 0, np.cos(np.radians(10))], atol=1e-5)
+    finally:
+        tilted.close()
+
+
+def test_observation_function_geometry():
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 500, np.uint16)  # a wall 0.5 m in front of the camera
+    depth[0, 0] = 0  # no return
+    pts = depth_to_points(depth, K)
+    assert np.isnan(pts[0]).all() and np.allclose(pts[1:, 2], 0.5)
+    np.testing.assert_allclose(pts[24 * 64 + 32], [0, 0, 0.5])  # the principal point looks straight ahead
+    # camera 1 m above the origin looking down (OpenCV frame: z forward = world -z)
+    cam_to_world = np.array([[1, 0, 0, 0.1], [0, -1, 0, 0], [0, 0, -1, 1.0], [0, 0, 0, 1]], float)
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    rgb[..., 0] = 255
+    cloud = build_point_cloud(rgb, depth, K, cam_to_world, workspace=(np.array([-1, -1, 0.0]), np.array([1, 1, 1.0])), n=64)
+    assert cloud.shape == (64, 6) and np.allclose(cloud[:, 2], 0.5) and np.allclose(cloud[:, 3:], [1, 0, 0])
+    with pytest.raises(ValueError, match="empty"):
+        build_point_cloud(rgb, depth, K, cam_to_world, workspace=(np.array([5, 5, 5.0]), np.array([6, 6, 6.0])))
+    assert hand_image(np.zeros((120, 160, 3), np.uint8)).shape == (84, 84, 3)
