@@ -13,8 +13,6 @@ from typing import Iterator
 import numpy as np
 
 OPEN, CLOSED = 0.035, -0.005
-SPEED = 0.03  # m per 10 Hz step (0.3 m/s)
-TURN = math.radians(8)  # rad per step
 
 
 def pose_action(T: np.ndarray, gripper: float) -> np.ndarray:
@@ -29,34 +27,6 @@ def frame(z_axis, y_hint, position) -> np.ndarray:
     T = np.eye(4)
     T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = np.cross(y, z), y, z, position
     return T
-
-
-def _slerp_rotation(R0: np.ndarray, R1: np.ndarray, s: float) -> np.ndarray:
-    """Geodesic interpolation between rotations (Rodrigues)."""
-    dR = R0.T @ R1
-    angle = math.acos(np.clip((np.trace(dR) - 1) / 2, -1, 1))
-    if angle < 1e-9:
-        return R1
-    axis = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]])
-    if np.linalg.norm(axis) < 1e-9:  # 180 degrees: any perpendicular axis
-        axis = np.linalg.svd(dR - np.eye(3))[2][-1]
-    axis /= np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    a = s * angle
-    return R0 @ (np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K)
-
-
-def move(T0: np.ndarray, T1: np.ndarray, gripper: float) -> Iterator[np.ndarray]:
-    """Straight-line moves between tcp poses at the expert's speed."""
-    dist = np.linalg.norm(T1[:3, 3] - T0[:3, 3])
-    angle = math.acos(np.clip((np.trace(T0[:3, :3].T @ T1[:3, :3]) - 1) / 2, -1, 1))
-    n = max(1, math.ceil(max(dist / SPEED, angle / TURN)))
-    for i in range(1, n + 1):
-        s = i / n
-        T = np.eye(4)
-        T[:3, :3] = _slerp_rotation(T0[:3, :3], T1[:3, :3], s)
-        T[:3, 3] = (1 - s) * T0[:3, 3] + s * T1[:3, 3]
-        yield pose_action(T, gripper)
 
 
 def hold(T: np.ndarray, gripper: float, steps: int) -> Iterator[np.ndarray]:
