@@ -1,0 +1,88 @@
+"""Jerk-limited joint trajectories at 200 Hz through the IK waypoints of an action chunk (ruckig, online).
+
+    smoother = Smoother(q_now)
+    ticks = smoother.follow(waypoints, waypoint_dt=0.1)      # (T, 6) at the policy's 10 Hz -> (20 T, 6) at 200 Hz
+
+Every 200 Hz tick asks ruckig for the next state towards the current waypoint, with a target velocity that points
+at the next one, so the arm flows through a chunk instead of stopping at each waypoint. Velocity, acceleration and
+jerk stay within ``JointLimits`` (below the PIPER firmware's caps of 3 rad/s and 5 rad/s^2). Never use ruckig's
+``intermediate_positions``: the community build sends those to a cloud service.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from ruckig import InputParameter, OutputParameter, Result, Ruckig
+
+TICK = 1 / 200
+
+
+@dataclass
+class JointLimits:
+    """Per-joint limits for the smoothed trajectory (rad/s, rad/s^2, rad/s^3); defaults sit below the firmware caps."""
+
+    velocity: np.ndarray = field(default_factory=lambda: np.full(6, 2.5))
+    acceleration: np.ndarray = field(default_factory=lambda: np.full(6, 4.0))
+    jerk: np.ndarray = field(default_factory=lambda: np.full(6, 40.0))
+
+
+class Smoother:
+    def __init__(self, q: np.ndarray, limits: JointLimits | None = None, dt: float = TICK):
+        self.limits = limits or JointLimits()
+        self.dt = dt
+        self.otg = Ruckig(6, dt)
+        self.inp, self.out = InputParameter(6), OutputParameter(6)
+        self.inp.max_velocity = list(self.limits.velocity)
+        self.inp.max_acceleration = list(self.limits.acceleration)
+        self.inp.max_jerk = list(self.limits.jerk)
+        self.reset(q)
+
+    def reset(self, q, dq=None, ddq=None) -> None:
+        """Start from joint state q (and velocity, acceleration; default at rest)."""
+        self.inp.current_position = list(np.asarray(q, float))
+        self.inp.current_velocity = list(np.zeros(6) if dq is None else np.asarray(dq, float))
+        self.inp.current_acceleration = list(np.zeros(6) if ddq is None else np.asarray(ddq, float))
+
+    @property
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(position, velocity, acceleration) after the last tick."""
+        return (np.array(self.inp.current_position), np.array(self.inp.current_velocity),
+                np.array(self.inp.current_acceleration))
+
+    def tick(self, target: np.ndarray, target_velocity: np.ndarray | None = None) -> np.ndarray:
+        """One 200 Hz step towards ``target`` (6,), arriving with ``target_velocity``; returns the new position."""
+        self.inp.target_position = list(np.asarray(target, float))
+        v = np.zeros(6) if target_velocity is None else np.clip(target_velocity, -self.limits.velocity,
+                                                                 self.limits.velocity)
+        self.inp.target_velocity = list(v)
+        self.inp.target_acceleration = [0.0] * 6
+        result = self.otg.update(self.inp, self.out)
+        if result not in (Result.Working, Result.Finished):
+            raise RuntimeError(f"ruckig failed ({result}) towards {np.round(target, 4).tolist()}")
+        self.out.pass_to_input(self.inp)
+        return np.array(self.out.new_position)
+
+    def follow(self, waypoints: np.ndarray, waypoint_dt: float = 0.1, settle: bool = True) -> np.ndarray:
+        """Waypoints (T, 6) spaced ``waypoint_dt`` apart -> positions (N, 6) at 200 Hz.
+
+        Each waypoint is the target for waypoint_dt seconds, approached with the velocity that leads to the next
+        one; with ``settle`` the last waypoint is held until the arm is at rest there.
+        """
+        waypoints = np.asarray(waypoints, float)
+        ticks_per = max(1, round(waypoint_dt / self.dt))
+        out = []
+        for k, target in enumerate(waypoints):
+            nxt = waypoints[k + 1] if k + 1 < len(waypoints) else target
+            v = (nxt - target) / waypoint_dt
+            for _ in range(ticks_per):
+                out.append(self.tick(target, v))
+        while settle:
+            q, dq, _ = self.state
+            if np.abs(q - waypoints[-1]).max() < 1e-6 and np.abs(dq).max() < 1e-6:
+                break
+            out.append(self.tick(waypoints[-1]))
+            if len(out) > 200 * 60:
+                raise RuntimeError("trajectory did not settle within a minute")
+        return np.array(out)
