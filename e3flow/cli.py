@@ -34,6 +34,79 @@ def _doctor(args: argparse.Namespace) -> int:
     return run_doctor(args.out)
 
 
+def _train_arguments(p: argparse.ArgumentParser) -> None:
+    from e3flow.train import TASK_ENVS
+
+    p.add_argument("--task", required=True, choices=sorted(TASK_ENVS))
+    p.add_argument("--data", required=True, help="demonstration .hdf5 (envs/collect.py layout)")
+    p.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
+    p.add_argument("--out", required=True, help="run folder; an existing run resumes from its last checkpoint")
+    p.add_argument("--epochs", type=int, default=100)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--n-demos", type=int, default=None)
+    p.add_argument("--method", default="rectified_flow")
+    p.add_argument("--fusion", default="fem", choices=["fem", "cat", "none"])
+    p.add_argument("--eval-every", type=int, default=0, help="epochs between twin evaluations (0: never)")
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--checkpoint-every", type=int, default=10)
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
+    p.add_argument("--seed", type=int, default=0)
+
+
+@command("train", "train E3Flow on a demonstration file (resumes an interrupted run)", _train_arguments)
+def _train(args: argparse.Namespace) -> int:
+    import torch
+
+    from e3flow.train import TrainConfig, Trainer
+
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    cfg = TrainConfig(task=args.task, data=args.data, preset=args.preset, out=args.out, epochs=args.epochs,
+                      batch_size=args.batch_size, n_demos=args.n_demos, method=args.method, fusion=args.fusion,
+                      eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+                      checkpoint_every=args.checkpoint_every, max_steps=args.max_steps, seed=args.seed)
+    print(Trainer(cfg).train())
+    return 0
+
+
+def _eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="run folder (uses checkpoints/best, else checkpoints/last) "
+                                                       "or a folder with config.json + model.safetensors")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--tilt-deg", type=float, default=0.0)
+    p.add_argument("--record", type=int, default=1, help="episodes recorded as mp4")
+    p.add_argument("--task", default=None, help="twin task (default: the run's train_config.json)")
+    p.add_argument("--out", default=None, help="folder for summary.json and videos (default: RUN/eval)")
+    p.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many steps (default: the task's)")
+
+
+@command("eval", "evaluate a checkpoint on its twin task; prints and writes a JSON summary", _eval_arguments)
+def _eval(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from e3flow.evaluate import evaluate
+    from e3flow.policy import E3FlowPolicy
+    from e3flow.train import TASK_ENVS
+
+    run = Path(args.checkpoint)
+    folder = next((f for f in (run / "checkpoints" / "best", run / "checkpoints" / "last", run)
+                   if (f / "config.json").is_file()), None)
+    if folder is None:
+        raise SystemExit(f"--checkpoint {run}: no config.json in it or in its checkpoints/best or checkpoints/last")
+    task = args.task
+    if task is None:
+        cfg_file = run / "train_config.json"
+        if not cfg_file.is_file():
+            raise SystemExit(f"--checkpoint {run}: no train_config.json, so pass --task")
+        task = json.loads(cfg_file.read_text())["task"]
+    policy = E3FlowPolicy.from_pretrained(folder)
+    out = Path(args.out) if args.out else run / "eval"
+    summary = evaluate(policy, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
+                       max_steps=args.max_steps)
+    print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=2))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="e3flow", description="E3Flow policy, PIPER twin and deployment tools.")
     parser.add_argument("--version", action="version", version=f"e3flow {__version__}")

@@ -1,0 +1,104 @@
+"""Training on a tiny generated demonstration file: the loss falls, checkpoints resume exactly, eval runs them."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from e3flow.dataset import DemoDataset
+from e3flow.train import TrainConfig, Trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def make_file(path: Path, n_demos: int = 3, T: int = 20) -> Path:
+    """Demos in the collect.py layout: the gripper moves in a straight line; the cloud is a noisy blob."""
+    rng = np.random.default_rng(0)
+    with h5py.File(path, "w") as f:
+        for i in range(n_demos):
+            g = f.create_group(f"data/demo_{i}")
+            start = np.array([0.3, 0.0, 0.1]) + rng.uniform(-0.05, 0.05, 3)
+            pos = start + np.linspace(0, 1, T)[:, None] * np.array([0.05, 0.03, -0.04])
+            cols = np.tile([1, 0, 0, 0, -1, 0], (T, 1))  # pointing down
+            grip = np.where(np.arange(T) < T // 2, 0.035, 0.0)[:, None]
+            g.create_dataset("actions", data=np.hstack([pos, cols, grip]).astype(np.float32))
+            g.attrs["seed"], g.attrs["num_samples"] = i, T
+            cloud = np.concatenate([rng.normal([0.3, 0, 0.05], 0.05, (T, 1024, 3)), rng.uniform(0, 1, (T, 1024, 3))], -1)
+            g.create_dataset("obs/point_cloud", data=cloud.astype(np.float32))
+            g.create_dataset("obs/robot0_eye_in_hand_image", data=rng.integers(0, 255, (T, 84, 84, 3), dtype=np.uint8))
+            g.create_dataset("obs/robot0_eef_pos", data=pos.astype(np.float32))
+            g.create_dataset("obs/robot0_eef_quat", data=np.tile([1.0, 0, 0, 0], (T, 1)).astype(np.float32))
+            g.create_dataset("obs/robot0_gripper_qpos", data=np.hstack([grip, grip]).astype(np.float32))
+        f["data"].attrs["env_args"] = json.dumps({"env_name": "StackBlocks-v1"})
+        f.create_dataset("mask/train", data=np.array([f"demo_{i}" for i in range(n_demos - 1)], dtype="S"))
+        f.create_dataset("mask/valid", data=np.array([f"demo_{n_demos - 1}"], dtype="S"))
+    return path
+
+
+def test_dataset_windows_padding_split_and_errors(tmp_path):
+    path = make_file(tmp_path / "d.hdf5")
+    ds = DemoDataset(path, horizon=16, n_obs_steps=2, split="train")
+    assert len(ds.demos) == 2 and len(ds) == 2 * 20  # one sample per step, the first padded at the start
+    s = ds[0]
+    assert s["point_cloud"].shape == (2, 1024, 6) and s["robot0_eye_in_hand_image"].shape == (2, 3, 84, 84)
+    assert s["action"].shape == (16, 10) and s["robot0_eye_in_hand_image"].max() <= 1.0
+    assert torch.equal(s["robot0_eef_pos"][0], s["robot0_eef_pos"][1])  # padded by repeating the first step
+    last = ds[len(ds) // 2 - 1]
+    assert torch.equal(last["action"][-1], last["action"][-2])  # padded by repeating the last action
+    assert len(DemoDataset(path, split="valid").demos) == 1
+    assert DemoDataset(path, split="all", n_demos=2, seed=1).demos[0]["action"].shape == (20, 10)
+    with h5py.File(path, "a") as f:
+        del f["data/demo_0/obs/robot0_eef_quat"]
+    with pytest.raises(KeyError, match="robot0_eef_quat"):
+        DemoDataset(path)
+
+
+def test_augmentation_rotates_everything_about_the_gripper(tmp_path):
+    ds = DemoDataset(make_file(tmp_path / "d.hdf5"), augment=True)
+    np.random.seed(3)
+    a, plain = ds[5], DemoDataset(tmp_path / "d.hdf5")[5]
+    c = plain["robot0_eef_pos"][-1]
+    torch.testing.assert_close(a["robot0_eef_pos"][-1], c)  # the current gripper stays put
+    d_plain = (plain["action"][:, :3] - c).norm(dim=-1)
+    torch.testing.assert_close((a["action"][:, :3] - c).norm(dim=-1), d_plain, atol=1e-5, rtol=0)
+    assert not torch.allclose(a["action"][:, :3], plain["action"][:, :3])
+
+
+def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = dict(data=str(data), out=str(tmp_path / "run"), batch_size=8, lr=1e-3, warmup_steps=1, epochs=50,
+               fusion="none", augment=False, checkpoint_every=1)
+    trainer = Trainer(TrainConfig(**cfg, max_steps=3))
+    batch = next(iter(torch.utils.data.DataLoader(trainer.train_set, batch_size=16)))
+
+    def fixed_loss(policy):
+        torch.manual_seed(0)
+        with torch.no_grad():
+            return policy(batch)[0].item()
+
+    before = fixed_loss(trainer.policy)
+    trainer.train()
+    rng_saved = torch.get_rng_state()
+    resumed = Trainer(TrainConfig(**cfg, max_steps=12))
+    assert resumed.step == 3 and torch.equal(torch.get_rng_state(), rng_saved)  # same step, same RNG
+    resumed.train()
+    assert resumed.step == 12
+    after = fixed_loss(resumed.policy)
+    print(f"loss on a fixed batch: {before:.3f} -> {after:.3f}")
+    assert after < 0.8 * before
+    lines = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert lines[-1]["step"] == 12 and (tmp_path / "run" / "checkpoints" / "last" / "model.safetensors").is_file()
+
+    res = subprocess.run([sys.executable, "-m", "e3flow", "eval", "--checkpoint", str(tmp_path / "run"),
+                          "--episodes", "1", "--max-steps", "9", "--record", "1"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "eval" / "summary.json").read_text())
+    assert summary["episodes"] == 1 and summary["episodes_detail"][0]["steps"] == 9
+    assert summary["latency_ms_per_chunk"] > 0 and (tmp_path / "run" / "eval" / "episode_000.mp4").stat().st_size > 0
