@@ -107,6 +107,28 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _job_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="stack_blocks")
+    p.add_argument("--demos", type=int, default=10)
+    p.add_argument("--train-minutes", type=float, default=30.0)
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="runs/default_job")
+    p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")
+    p.add_argument("--train-steps", type=int, default=None, help="stop training after this many steps (smoke runs)")
+
+
+@command("job", "the default end-to-end job: collect demos -> train -> evaluate -> report.md", _job_arguments)
+def _job(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from e3flow.job import run_job
+
+    run_job(args.task, args.demos, args.train_minutes, args.episodes, Path(args.out), args.workers,
+            max_eval_steps=args.max_eval_steps, train_steps=args.train_steps)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="e3flow", description="E3Flow policy, PIPER twin and deployment tools.")
     parser.add_argument("--version", action="version", version=f"e3flow {__version__}")

@@ -65,6 +65,8 @@ class TrainConfig:
     augment: bool = True
     max_steps: int | None = None
     """Stop after this many optimizer steps (tests, smoke runs); None: run all epochs."""
+    max_minutes: float | None = None
+    """Stop (with a checkpoint) after this much wall time in this process; None: no time limit."""
 
     def __post_init__(self):
         if self.task not in TASK_ENVS:
@@ -172,7 +174,10 @@ class Trainer:
     def train(self) -> dict:
         from tqdm import tqdm
 
+        import time
+
         cfg = self.cfg
+        t_start = time.monotonic()
         loader_gen = torch.Generator().manual_seed(cfg.seed + self.epoch)
         bar = tqdm(total=cfg.epochs * self.steps_per_epoch, initial=self.step, desc="train", unit="step")
         done = False
@@ -194,7 +199,8 @@ class Trainer:
                 losses.append(info["loss"])
                 bar.update(1)
                 bar.set_postfix(loss=f"{info['loss']:.4f}", epoch=self.epoch)
-                if cfg.max_steps is not None and self.step >= cfg.max_steps:
+                out_of_time = cfg.max_minutes is not None and time.monotonic() - t_start > 60 * cfg.max_minutes
+                if (cfg.max_steps is not None and self.step >= cfg.max_steps) or out_of_time:
                     done = True
                     break
             self.epoch += 1

@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
-# Quick-start command (a): set everything up (idempotent), then run the default end-to-end job.
-# Today the job is the machine check (one rendered ManiSkill frame); it grows into
-# collect demos -> train -> evaluate on the StackBlocks twin as those parts land.
+# Quick-start command (a): set everything up (idempotent), then run the default end-to-end job on the
+# StackBlocks twin: collect 10 scripted demos -> train the cpu preset for 30 minutes -> evaluate 5 episodes ->
+# runs/default_job/report.md (success rate, loss curve, one rollout video). Every stage resumes if interrupted.
+# Extra arguments go to `e3flow job` (see `.venv/bin/e3flow job --help`).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$ROOT/scripts/setup.sh"
 cd "$ROOT"
-exec .venv/bin/e3flow doctor --out outputs/doctor "$@"
+.venv/bin/e3flow doctor --out outputs/doctor
+exec .venv/bin/e3flow job --out runs/default_job "$@"

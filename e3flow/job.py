@@ -1,0 +1,81 @@
+"""The default end-to-end job: collect demos on a twin task -> train -> evaluate -> a short markdown report.
+
+    e3flow job [--task stack_blocks] [--demos 10] [--train-minutes 30] [--episodes 5] [--out runs/default_job]
+
+Every stage resumes: the demo file is reused when complete, training continues from its last checkpoint.
+The report states the success rate it measured, whatever it is.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def loss_curve(log: Path, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
+    fig, ax = plt.subplots(figsize=(5, 3))
+    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], marker="o")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("training loss (epoch mean)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
+def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Path, workers: int = 2,
+            preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None) -> dict:
+    from e3flow.evaluate import evaluate
+    from e3flow.policy import E3FlowPolicy
+    from e3flow.train import TASK_ENVS, TrainConfig, Trainer
+
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    data = out / f"{task}_{demos}demos.hdf5"
+    t0 = time.monotonic()
+    if not data.is_file():
+        subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task, "--num-demos", str(demos),
+                        "--workers", str(workers), "--out", str(data)], check=True)
+    timings["collect_s"] = round(time.monotonic() - t0, 1)
+
+    t0 = time.monotonic()
+    run = out / "run"
+    cfg = TrainConfig(task=task, data=str(data), out=str(run), preset=preset, epochs=10_000, batch_size=16,
+                      warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes, max_steps=train_steps)
+    trained = Trainer(cfg).train()
+    timings["train_s"] = round(time.monotonic() - t0, 1)
+
+    t0 = time.monotonic()
+    policy = E3FlowPolicy.from_pretrained(run / "checkpoints" / "last")
+    summary = evaluate(policy, TASK_ENVS[task], episodes, out / "eval", record=1, max_steps=max_eval_steps)
+    timings["eval_s"] = round(time.monotonic() - t0, 1)
+
+    loss_curve(run / "log.jsonl", out / "loss.png")
+    report = out / "report.md"
+    report.write_text(
+        f"# E3Flow default job: {TASK_ENVS[task]}\n\n"
+        f"- demonstrations: {demos} scripted, `{data.name}`\n"
+        f"- training: {preset} preset, {trained['step']} optimizer steps ({trained['epoch']} epochs) in "
+        f"{timings['train_s']:.0f} s\n"
+        f"- evaluation: {episodes} episodes from fixed seeds; **success rate {summary['success_rate']:.0%}**, "
+        f"mean episode length {summary['mean_episode_length']:.0f} steps, median latency "
+        f"{summary['latency_ms_per_chunk'] or 0:.0f} ms per chunk\n"
+        f"- wall time: collect {timings['collect_s']:.0f} s, train {timings['train_s']:.0f} s, "
+        f"evaluate {timings['eval_s']:.0f} s\n\n"
+        "![training loss](loss.png)\n\n"
+        "Rollout (head view): [eval/episode_000.mp4](eval/episode_000.mp4)\n")
+    result = {"report": str(report), "success_rate": summary["success_rate"], **timings, **trained}
+    print(json.dumps(result, indent=2))
+    return result
