@@ -39,8 +39,10 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
 
     import envs  # noqa: F401
 
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
     env = gym.make(env_id, tilt_deg=tilt_deg, render_mode="rgb_array" if record else None)
-    limit = max_steps or env.spec.max_episode_steps
+    limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
     out_dir = Path(out_dir) if out_dir is not None else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
