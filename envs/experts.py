@@ -12,6 +12,8 @@ from typing import Iterator
 
 import numpy as np
 
+from envs.tasks.common import actor_matrix
+
 OPEN, CLOSED = 0.035, -0.005
 
 
@@ -77,9 +79,10 @@ def via_joints(env, waypoints) -> Iterator[np.ndarray]:
         q = q_next
 
 
-def pick_and_place(env, block, T_grasp, approach, place_at, up) -> Iterator[np.ndarray]:
+def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025) -> Iterator[np.ndarray]:
     """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
-    then set it down upright with its centre at ``place_at()`` (called after the lift), release and back off.
+    then set it down upright with its centre at ``place_at()`` (called after the lift) from ``clearance`` above,
+    release and back off.
 
     The place pose is computed from where the block actually sits in the hand, so the block, not the tcp,
     lands on the target. Heights stay low: with J5 limited to +-70 deg the PIPER points straight down only
@@ -97,7 +100,7 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up) -> Iterator[np.n
     T_block[:3, 3] = place_at()
     T_place = T_block @ np.linalg.inv(in_hand)
     above, retreat = T_place.copy(), T_place.copy()
-    above[:3, 3] += 0.025 * up
+    above[:3, 3] += clearance * up
     retreat[:3, 3] += 0.025 * up
     yield from via_joints(env, [(above, CLOSED, 0), (T_place, CLOSED, 0), (T_place, OPEN, 4), (retreat, OPEN, 0)])
 
@@ -155,7 +158,31 @@ def stack_blocks_expert(env) -> Iterator[np.ndarray]:
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
-EXPERTS = {"StackBlocks-v1": stack_blocks_expert}
+def closing_axis(R: np.ndarray, normal: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    """The object's axis (of x, y) that lies in the surface and is nearest to the robot's y, signed along it."""
+    candidates = [R[:, k] for k in (0, 1, 2) if abs(R[:, k] @ normal) < 0.7]
+    y = max(candidates, key=lambda a: abs(a @ tilt[:3, 1]))
+    return y if y @ tilt[:3, 1] >= 0 else -y
+
+
+def storing_toys_expert(env) -> Iterator[np.ndarray]:
+    """StoringToys-v1: the toy from the slope into the bowl, let go just above the bowl's floor."""
+    from envs.tasks.storing_toys import BOWL_FLOOR, BOWL_H, TOY_BODY
+
+    u = env.unwrapped
+    tilt = u.base_pose.to_transformation_matrix()
+    up, normal = tilt[:3, 2], tilt[:3, :3] @ u.slope_R[:, 2]
+    pose = actor_matrix(u.toy)
+    y = pose[:3, 1] if pose[:3, 1] @ tilt[:3, 1] >= 0 else -pose[:3, 1]  # across the body, clear of the head
+    # the fingertips reach 15 mm past the tcp: grasp above the body's centre, so they stay clear of the board
+    T_grasp, approach = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y, up)
+    bowl = (tilt @ np.r_[u.bowl_p, 1.0])[:3]
+    yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: bowl + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01),
+                              up, clearance=BOWL_H)
+    yield from hold(u.tcp_matrix(), OPEN, 5)
+
+
+EXPERTS = {"StackBlocks-v1": stack_blocks_expert, "StoringToys-v1": storing_toys_expert}
 
 
 def run_expert(env, seed: int, on_step=None) -> tuple[bool, list[np.ndarray]]:

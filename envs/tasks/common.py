@@ -1,0 +1,98 @@
+"""Shared pieces of the twin task scenes: rotations, the inclined board with a stop, simple composite objects."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import sapien
+import torch
+from mani_skill.utils.structs.pose import Pose
+
+#: rubber-like contact: objects stay put on a 60 deg board and in the PIPER's fingers
+GRIP = sapien.physx.PhysxMaterial(static_friction=2.0, dynamic_friction=1.5, restitution=0.0)
+SLOPE_HALF = (0.07, 0.09, 0.006)  # m, the inclined board
+LEDGE = (0.006, 0.02)  # m, half-thickness and height of the stop along the board's lower edge
+
+
+def quat_from_matrix(R: np.ndarray) -> list[float]:
+    """(3, 3) -> wxyz (SAPIEN order)."""
+    from envs.observation import matrix_to_quat_xyzw
+
+    x, y, z, w = matrix_to_quat_xyzw(R)
+    return [float(w), float(x), float(y), float(z)]
+
+
+def rot_x(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def rot_y(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def material(rgba) -> sapien.render.RenderMaterial:
+    return sapien.render.RenderMaterial(base_color=list(rgba))
+
+
+def build_slope(scene, rgba, name: str = "slope"):
+    """A kinematic board (frame: z = surface normal, x = up the slope) with a stop along its lower edge, so
+    objects stay on it at steep angles as they would against a real board's lip."""
+    b = scene.create_actor_builder()
+    b.add_box_collision(half_size=SLOPE_HALF, material=GRIP)
+    b.add_box_visual(half_size=SLOPE_HALF, material=material(rgba))
+    ledge_pose = sapien.Pose([-SLOPE_HALF[0] + LEDGE[0], 0, SLOPE_HALF[2] + LEDGE[1] / 2])
+    ledge_half = [LEDGE[0], SLOPE_HALF[1], LEDGE[1] / 2]
+    b.add_box_collision(ledge_pose, half_size=ledge_half, material=GRIP)
+    b.add_box_visual(ledge_pose, half_size=ledge_half, material=material(rgba))
+    b.initial_pose = sapien.Pose([0.3, 0, 0.1])
+    return b.build_kinematic(name=name)
+
+
+def place_slope(env, slope, angle: float, yaw: float, centre_xy) -> tuple[np.ndarray, np.ndarray]:
+    """Stand the board on the table, rising away from the robot (so it faces the robot). Returns its rotation
+    and centre in the table frame."""
+    R = rot_z(yaw) @ rot_y(-angle)
+    h = SLOPE_HALF
+    lift = h[0] * math.sin(angle) + h[2] * math.cos(angle)
+    p = np.array([centre_xy[0], centre_xy[1], lift])
+    slope.set_pose(Pose.create(env.on_table(p.tolist(), quat_from_matrix(R))))
+    return R, p
+
+
+def against_stop(slope_R, slope_p, half_along: float, half_normal: float, across: float) -> np.ndarray:
+    """Table-frame centre of an object resting on the board against its stop (half-extents along the slope and
+    along the normal), ``across`` metres off the board's centre line."""
+    local = np.array([-SLOPE_HALF[0] + 2 * LEDGE[0] + half_along + 2e-3, across, SLOPE_HALF[2] + half_normal + 1e-3])
+    return slope_p + slope_R @ local
+
+
+def set_actor(env, actor, p_table, R_table) -> None:
+    """Place a dynamic actor at rest at a table-frame pose."""
+    actor.set_pose(Pose.create(env.on_table(np.asarray(p_table).tolist(), quat_from_matrix(R_table))))
+    actor.set_linear_velocity(torch.zeros(1, 3))
+    actor.set_angular_velocity(torch.zeros(1, 3))
+
+
+def actor_matrix(actor) -> np.ndarray:
+    """World-frame 4x4 pose of an actor."""
+    return actor.pose.to_transformation_matrix()[0].cpu().numpy()
+
+
+def ring(builder, radius: float, wall: float, height: float, z0: float, rgba, n: int = 16) -> None:
+    """A round wall of ``n`` boxes (a bowl's side, a round hole's rim) around the builder's z axis."""
+    chord = 2 * (radius + wall) * math.tan(math.pi / n)
+    for i in range(n):
+        a = 2 * math.pi * i / n
+        pose = sapien.Pose([(radius + wall / 2) * math.cos(a), (radius + wall / 2) * math.sin(a), z0 + height / 2],
+                           quat_from_matrix(rot_z(a)))
+        half = [wall / 2, chord / 2, height / 2]
+        builder.add_box_collision(pose, half_size=half, material=GRIP)
+        builder.add_box_visual(pose, half_size=half, material=material(rgba))

@@ -1,0 +1,64 @@
+"""StoringToys-v1: a toy lies on an inclined plane (15-60 deg); success when it rests in the bowl."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import sapien
+import torch
+from mani_skill.utils.registration import register_env
+
+from envs.tasks.common import GRIP, actor_matrix, against_stop, build_slope, material, place_slope, ring, rot_z, set_actor
+from envs.twin import PiperTwinEnv
+
+TOY_BODY = (0.022, 0.014, 0.012)  # m, half-extents of the toy's body (the fingers close across its y)
+TOY_HEAD = 0.011  # m, radius of the head at the body's front (+x) end
+TOY_CLEAR_OF_STOP = 0.048  # m from the board's stop to the toy's centre
+BOWL_R, BOWL_WALL, BOWL_H, BOWL_FLOOR = 0.055, 0.006, 0.035, 0.004  # m: inner radius, wall, height, floor
+
+
+@register_env("StoringToys-v1", max_episode_steps=250)
+class StoringToysEnv(PiperTwinEnv):
+    """Randomised per episode: slope angle 15-60 deg, slope and toy within 10 cm, the toy's spin about the slope
+    normal, the slope's yaw +-15 deg, the bowl's place on the other side within 3 cm."""
+
+    def _load_objects(self, options):
+        self.slope = build_slope(self.scene, [0.75, 0.6, 0.3, 1])
+        b = self.scene.create_actor_builder()
+        b.add_box_collision(half_size=TOY_BODY, material=GRIP, density=400)
+        b.add_box_visual(half_size=TOY_BODY, material=material([0.95, 0.75, 0.1, 1]))
+        head = sapien.Pose([TOY_BODY[0] + TOY_HEAD * 0.6, 0, TOY_HEAD * 0.4])
+        b.add_sphere_collision(head, radius=TOY_HEAD, material=GRIP, density=400)
+        b.add_sphere_visual(head, radius=TOY_HEAD, material=material([0.9, 0.35, 0.1, 1]))
+        b.initial_pose = sapien.Pose([0.3, 0, 0.3])
+        self.toy = b.build(name="toy")
+        b = self.scene.create_actor_builder()
+        floor = sapien.Pose([0, 0, BOWL_FLOOR / 2], [math.cos(math.pi / 4), 0, math.sin(math.pi / 4), 0])
+        b.add_cylinder_collision(floor, radius=BOWL_R + BOWL_WALL, half_length=BOWL_FLOOR / 2, material=GRIP)
+        b.add_cylinder_visual(floor, radius=BOWL_R + BOWL_WALL, half_length=BOWL_FLOOR / 2,
+                              material=material([0.85, 0.85, 0.9, 1]))
+        ring(b, BOWL_R, BOWL_WALL, BOWL_H, 0.0, [0.85, 0.85, 0.9, 1])
+        b.initial_pose = sapien.Pose([0.25, 0.15, 0])
+        self.bowl = b.build_kinematic(name="bowl")
+
+    def _initialize_objects(self, options):
+        rng = self._episode_rng
+        self.slope_angle = math.radians(rng.uniform(15.0, 60.0))
+        yaw = math.radians(rng.uniform(-15.0, 15.0))
+        side = 1.0 if rng.uniform() < 0.5 else -1.0  # slope on this side of the centre line, bowl on the other
+        centre = np.array([0.33, 0.07 * side]) + rng.uniform(-0.05, 0.05, 2)
+        self.slope_R, self.slope_p = place_slope(self, self.slope, self.slope_angle, yaw, centre)
+        spin = rng.uniform(-math.pi, math.pi)
+        # up the board from its stop, so that a finger fits between the two whatever the toy's spin
+        p = against_stop(self.slope_R, self.slope_p, TOY_CLEAR_OF_STOP, TOY_BODY[2], rng.uniform(-0.04, 0.04))
+        set_actor(self, self.toy, p, self.slope_R @ rot_z(spin))
+        self.bowl_p = np.array([0.25, -0.15 * side, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0]
+        self.bowl.set_pose(self.on_table(self.bowl_p.tolist()))
+
+    def evaluate(self):
+        to_bowl = np.linalg.inv(actor_matrix(self.bowl)) @ actor_matrix(self.toy)
+        inside = np.linalg.norm(to_bowl[:2, 3]) < BOWL_R - 0.01 and to_bowl[2, 3] < BOWL_H
+        released = not bool(self.agent.is_grasping(self.toy)[0])
+        still = float(self.toy.linear_velocity[0].norm()) < 0.05
+        return {"success": torch.tensor([bool(inside and released and still)]), "in_bowl": torch.tensor([bool(inside)])}
