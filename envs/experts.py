@@ -79,10 +79,10 @@ def via_joints(env, waypoints) -> Iterator[np.ndarray]:
         q = q_next
 
 
-def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025) -> Iterator[np.ndarray]:
+def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025, orient=None) -> Iterator[np.ndarray]:
     """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
     then set it down upright with its centre at ``place_at()`` (called after the lift) from ``clearance`` above,
-    release and back off.
+    release and back off. ``orient(R)`` may turn the upright block's rotation R about ``up`` (to fit a slot).
 
     The place pose is computed from where the block actually sits in the hand, so the block, not the tcp,
     lands on the target. Heights stay low: with J5 limited to +-70 deg the PIPER points straight down only
@@ -97,12 +97,19 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025)
     in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
     T_block = np.eye(4)
     T_block[:3, :3] = align_to(block.pose.to_transformation_matrix()[0].cpu().numpy()[:3, :3], up)
+    if orient is not None:
+        T_block[:3, :3] = orient(T_block[:3, :3])
     T_block[:3, 3] = place_at()
     T_place = T_block @ np.linalg.inv(in_hand)
-    above, retreat = T_place.copy(), T_place.copy()
+    above = T_place.copy()
     above[:3, 3] += clearance * up
+    yield from via_joints(env, [(above, CLOSED, 3)])
+    # settled above the target: take out what slip and tracking error left, so the block lands where it should
+    miss = T_block[:3, 3] + clearance * up - actor_matrix(block)[:3, 3]
+    T_place[:3, 3] += miss - (miss @ up) * up
+    retreat = T_place.copy()
     retreat[:3, 3] += 0.025 * up
-    yield from via_joints(env, [(above, CLOSED, 0), (T_place, CLOSED, 0), (T_place, OPEN, 4), (retreat, OPEN, 0)])
+    yield from via_joints(env, [(T_place, CLOSED, 0), (T_place, OPEN, 4), (retreat, OPEN, 0)])
 
 
 _SEEDS = np.random.default_rng(0).uniform([-1.5, 0.3, -2.5, -1.5, -1.2, -1.5], [1.5, 2.8, -0.3, 1.5, 1.2, 1.5], (8, 6))
@@ -182,7 +189,60 @@ def storing_toys_expert(env) -> Iterator[np.ndarray]:
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
-EXPERTS = {"StackBlocks-v1": stack_blocks_expert, "StoringToys-v1": storing_toys_expert}
+LEANS_DEG = (0.0, 20.0, 35.0)  # tool lean from vertical for side-pinching upright objects, tried in order
+
+
+def upright_grasp(env, position, closing, up) -> tuple[np.ndarray, np.ndarray]:
+    """Pinch an upright object across ``closing`` from above, the tool leaning outwards (away from the base)
+    about the closing axis as far as needed for the IK to reach it. Returns (T_grasp, approach)."""
+    u = env.unwrapped
+    base = u.base_pose.to_transformation_matrix()
+    closing = closing - (closing @ up) * up
+    closing /= np.linalg.norm(closing)
+    radial = position - base[:3, 3]
+    radial = radial - (radial @ up) * up - (radial @ closing) * closing
+    radial /= np.linalg.norm(radial)
+    for lean in np.radians(LEANS_DEG):
+        a = math.cos(lean) * up - math.sin(lean) * radial
+        T = frame(-a, closing, position)
+        pre = T.copy()
+        pre[:3, 3] += PRE_GRASP * a
+        if reachable(env, T) and reachable(env, pre):
+            return T, a
+    return frame(-up, closing, position), up
+
+
+def nearest_quarter_turn(R_slot: np.ndarray, up: np.ndarray):
+    """orient() for pick_and_place: the quarter turn of the slot's axes nearest to the block's own about up."""
+    from envs.tasks.common import rot_z
+
+    def orient(R: np.ndarray) -> np.ndarray:
+        options = [R_slot @ rot_z(k * math.pi / 2) for k in range(4)]
+        return max(options, key=lambda Rk: np.trace(Rk.T @ R))
+
+    return orient
+
+
+def assembly_expert(env) -> Iterator[np.ndarray]:
+    """Assembly-v1: each peg picked from above near its top and lowered into its slot, upright, squared to the
+    square slot."""
+    from envs.tasks.assembly import PEG_HALF_H
+
+    u = env.unwrapped
+    tilt = u.base_pose.to_transformation_matrix()
+    up = tilt[:3, 2]
+    for name, peg in u.pegs.items():
+        pose = actor_matrix(peg)
+        closing = closing_axis(pose[:3, :3], up, tilt) if name == "cuboid" else tilt[:3, 1]
+        T_grasp, approach = upright_grasp(env, pose[:3, 3] + up * (PEG_HALF_H - 0.012), closing, up)
+        slot = u.slot_matrix(name)
+        orient = nearest_quarter_turn(slot[:3, :3], up) if name == "cuboid" else None
+        yield from pick_and_place(env, peg, T_grasp, approach, lambda: slot[:3, 3] + up * (PEG_HALF_H + 0.002), up,
+                                  clearance=0.03, orient=orient)
+    yield from hold(u.tcp_matrix(), OPEN, 5)
+
+
+EXPERTS = {"StackBlocks-v1": stack_blocks_expert, "StoringToys-v1": storing_toys_expert, "Assembly-v1": assembly_expert}
 
 
 def run_expert(env, seed: int, on_step=None) -> tuple[bool, list[np.ndarray]]:

@@ -86,12 +86,13 @@ def actor_matrix(actor) -> np.ndarray:
     return actor.pose.to_transformation_matrix()[0].cpu().numpy()
 
 
-def ring(builder, radius: float, wall: float, height: float, z0: float, rgba, n: int = 16) -> None:
-    """A round wall of ``n`` boxes (a bowl's side, a round hole's rim) around the builder's z axis."""
+def ring(builder, radius: float, wall: float, height: float, z0: float, rgba, n: int = 16, centre=(0.0, 0.0)) -> None:
+    """A round wall of ``n`` boxes (a bowl's side, a round slot's rim) about a vertical axis through ``centre``."""
     chord = 2 * (radius + wall) * math.tan(math.pi / n)
     for i in range(n):
         a = 2 * math.pi * i / n
-        pose = sapien.Pose([(radius + wall / 2) * math.cos(a), (radius + wall / 2) * math.sin(a), z0 + height / 2],
+        pose = sapien.Pose([centre[0] + (radius + wall / 2) * math.cos(a), centre[1] + (radius + wall / 2) * math.sin(a),
+                            z0 + height / 2],
                            quat_from_matrix(rot_z(a)))
         half = [wall / 2, chord / 2, height / 2]
         builder.add_box_collision(pose, half_size=half, material=GRIP)
