@@ -56,6 +56,20 @@ class PiperIK:
         self.limits = torch.tensor(self.chain.get_joint_limits(), dtype=torch.float64).T  # (6, 2)
         self.pos_tolerance, self.rot_tolerance, self.max_step = pos_tolerance, rot_tolerance, max_step
         self.max_iterations = max_iterations
+        self._atlas = None
+
+    def nearby_seeds(self, T_goal: np.ndarray, k: int = 8) -> np.ndarray:
+        """(k, 6) joint vectors whose TCP poses are nearest to T_goal (4, 4), from a fixed atlas of random joint
+        samples: starting points for poses far from the current joints, where a few generic seeds miss whole
+        regions of the workspace (the tool leaning outwards near the table, for one)."""
+        if self._atlas is None:
+            lo, hi = self.limits.numpy().T
+            q = np.random.default_rng(0).uniform(lo, hi, (50000, 6))
+            T = self.forward(q)
+            self._atlas = q, T[:, :3, 3], T[:, :3, :3].reshape(-1, 9)
+        q, p, R = self._atlas
+        d = np.linalg.norm(p - T_goal[:3, 3], axis=1) + 0.03 * np.linalg.norm(R - T_goal[:3, :3].reshape(9), axis=1)
+        return q[np.argsort(d)[:k]]
 
     def forward(self, q) -> np.ndarray:
         """Joint vectors (..., 6) -> TCP poses (..., 4, 4) in the base frame."""

@@ -235,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     from envs.experts import EXPERTS
 
     if env_id not in EXPERTS:
-        raise SystemExit(f"--task {args.task}: the {env_id} twin and its expert are not built yet "
+        raise SystemExit(f"--task {args.task}: the {env_id} expert is not built yet "
                          f"(available: {sorted(k for k, v in TASKS.items() if v in EXPERTS)})")
     collect(args)
     return 0

@@ -70,7 +70,7 @@ def via_joints(env, waypoints) -> Iterator[np.ndarray]:
         T = base_inv @ T_world
         result = u.ik.solve(T[None], q)
         if not result.ok:
-            result = u.ik.solve(T[None], q, extra_seeds=_SEEDS)
+            result = u.ik.solve(T[None], q, extra_seeds=np.vstack([_SEEDS, u.ik.nearby_seeds(T)]))
         q_next = result.q[0]
         n = max(1, math.ceil(np.abs(q_next - q).max() / JOINT_SPEED))
         for i in range(1, n + 1 + hold_steps):
@@ -82,7 +82,7 @@ def via_joints(env, waypoints) -> Iterator[np.ndarray]:
 def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025, orient=None) -> Iterator[np.ndarray]:
     """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
     then set it down upright with its centre at ``place_at()`` (called after the lift) from ``clearance`` above,
-    release and back off. ``orient(R)`` may turn the upright block's rotation R about ``up`` (to fit a slot).
+    release and back off. ``orient(R, in_hand)`` may replace the upright block's rotation R (to fit a slot, to stand a bottle up).
 
     The place pose is computed from where the block actually sits in the hand, so the block, not the tcp,
     lands on the target. Heights stay low: with J5 limited to +-70 deg the PIPER points straight down only
@@ -98,7 +98,7 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     T_block = np.eye(4)
     T_block[:3, :3] = align_to(block.pose.to_transformation_matrix()[0].cpu().numpy()[:3, :3], up)
     if orient is not None:
-        T_block[:3, :3] = orient(T_block[:3, :3])
+        T_block[:3, :3] = orient(T_block[:3, :3], in_hand)
     T_block[:3, 3] = place_at()
     T_place = T_block @ np.linalg.inv(in_hand)
     above = T_place.copy()
@@ -115,13 +115,17 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
 _SEEDS = np.random.default_rng(0).uniform([-1.5, 0.3, -2.5, -1.5, -1.2, -1.5], [1.5, 2.8, -0.3, 1.5, 1.2, 1.5], (8, 6))
 
 
-def reachable(env, T_world: np.ndarray) -> bool:
-    """Whether the IK reaches a world-frame tcp pose (from the current joints or a few fixed seeds)."""
+def reachable(env, T_world: np.ndarray, reconfigure: bool = False) -> bool:
+    """Whether the IK reaches a world-frame tcp pose (from the current joints or a few fixed seeds); with
+    ``reconfigure``, also through joints far from the current ones (seeds from the IK's atlas; via_joints
+    moves there in joint space)."""
     from envs.piper import READY_QPOS
 
     u = env.unwrapped
     T = np.linalg.inv(u.base_pose.to_transformation_matrix()) @ T_world
-    return u.ik.solve(T[None], u._joint_target, extra_seeds=np.vstack([READY_QPOS, _SEEDS])).ok
+    seeds = np.vstack([READY_QPOS, _SEEDS] + ([u.ik.nearby_seeds(T)] if reconfigure else []))
+    result = u.ik.solve(T[None], u._joint_target, extra_seeds=seeds)
+    return result.ok or (reconfigure and "jumps" in result.message)
 
 
 def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.ndarray, np.ndarray]:
@@ -216,7 +220,7 @@ def nearest_quarter_turn(R_slot: np.ndarray, up: np.ndarray):
     """orient() for pick_and_place: the quarter turn of the slot's axes nearest to the block's own about up."""
     from envs.tasks.common import rot_z
 
-    def orient(R: np.ndarray) -> np.ndarray:
+    def orient(R: np.ndarray, in_hand: np.ndarray) -> np.ndarray:
         options = [R_slot @ rot_z(k * math.pi / 2) for k in range(4)]
         return max(options, key=lambda Rk: np.trace(Rk.T @ R))
 
@@ -239,6 +243,89 @@ def assembly_expert(env) -> Iterator[np.ndarray]:
         orient = nearest_quarter_turn(slot[:3, :3], up) if name == "cuboid" else None
         yield from pick_and_place(env, peg, T_grasp, approach, lambda: slot[:3, 3] + up * (PEG_HALF_H + 0.002), up,
                                   clearance=0.03, orient=orient)
+    yield from hold(u.tcp_matrix(), OPEN, 5)
+
+
+def about_up(T: np.ndarray, up: np.ndarray, angle: float, pivot: np.ndarray) -> np.ndarray:
+    """T turned by ``angle`` about the vertical line through ``pivot``."""
+    K = np.array([[0, -up[2], up[1]], [up[2], 0, -up[0]], [-up[1], up[0], 0]])
+    R = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+    out = T.copy()
+    out[:3, :3] = R @ T[:3, :3]
+    out[:3, 3] = pivot + R @ (T[:3, 3] - pivot)
+    return out
+
+
+def signed_angle(a: np.ndarray, b: np.ndarray, up: np.ndarray) -> float:
+    """The angle about ``up`` from a to b (horizontal vectors)."""
+    return math.atan2(float(np.cross(a, b) @ up), float(a @ b))
+
+
+def horizontal(v: np.ndarray, up: np.ndarray) -> np.ndarray:
+    v = v - (v @ up) * up
+    return v / np.linalg.norm(v)
+
+
+BOTTLE_LEAN = math.radians(45)  # the tool leans this far from vertical towards the bottle's bottom, both at
+# pick (axis lying) and, as a consequence, at place (axis up): the PIPER cannot hold its tool level this low
+
+
+def bottle_place_expert(env) -> Iterator[np.ndarray]:
+    """BottlePlace-v1 - work in progress, not registered in EXPERTS: the turn of stage 1 works, the leaning
+    pinch of stage 2 misses the bottle (0 of seeds 0-5 succeed).
+
+    The only grasp that can stand the bottle up within the PIPER's reach pinches the body from
+    above with the tool leaning towards the bottom, which must then point away from the robot. So: if it does
+    not, turn the lying bottle about the vertical first (a straight-down pinch, set down again); then the
+    leaning pinch, and set it down upright on the mat."""
+    from envs.tasks.bottle_place import BODY_HALF, BODY_R, MAT_HALF
+
+    u = env.unwrapped
+    tilt = u.base_pose.to_transformation_matrix()
+    up = tilt[:3, 2]
+    B = actor_matrix(u.bottle)
+    outward = horizontal(B[:3, 3] - tilt[:3, 3], up)
+    turn = signed_angle(horizontal(-B[:3, 2], up), outward, up)  # to bring the bottom to point outward
+    if abs(turn) > math.radians(30):
+        centre = B[:3, 3]
+        closing = horizontal(np.cross(up, B[:3, 2]), up)
+        for sign in (1.0, -1.0):
+            T_grasp = frame(-up, sign * closing, centre + up * 0.004)
+            lifted = T_grasp.copy()
+            lifted[:3, 3] += 0.03 * up
+            turned = about_up(lifted, up, turn, centre)
+            if reachable(env, T_grasp, True) and reachable(env, turned, True):
+                break
+        down = turned.copy()
+        down[:3, 3] -= 0.028 * up
+        pre = T_grasp.copy()
+        pre[:3, 3] += PRE_GRASP * up
+        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, 0), (T_grasp, CLOSED, 5), (lifted, CLOSED, 0),
+                                    (turned, CLOSED, 0), (down, CLOSED, 0), (down, OPEN, 3), (turned, OPEN, 0)])
+        B = actor_matrix(u.bottle)
+    axis = B[:3, 2]
+    bottom_dir = horizontal(-axis, up)
+    approach = math.cos(BOTTLE_LEAN) * up - math.sin(BOTTLE_LEAN) * bottom_dir  # out of the bottle, up and back
+    closing = horizontal(np.cross(up, axis), up)
+    closing = closing if closing @ tilt[:3, 1] >= 0 else -closing
+    T_grasp = frame(-approach, closing, B[:3, 3] + axis * 0.015 + up * 0.004)
+    mat = (tilt @ np.r_[u.mat_p, 1.0])[:3]
+    target = mat + up * (2 * MAT_HALF[2] + BODY_HALF + 0.003)
+
+    def stand_up(R_aligned: np.ndarray, in_hand: np.ndarray) -> np.ndarray:
+        """Axis up; of the headings about it, the first whose tool pose the arm reaches."""
+        R0 = tilt[:3, :3]
+        for yaw in np.radians(np.r_[0:360:15]):
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = about_up(np.eye(4), up, yaw, np.zeros(3))[:3, :3] @ R0, target
+            T_tool = T @ np.linalg.inv(in_hand)
+            above = T_tool.copy()
+            above[:3, 3] += 0.03 * up
+            if reachable(env, T_tool, True) and reachable(env, above, True):
+                return T[:3, :3]
+        return R0
+
+    yield from pick_and_place(env, u.bottle, T_grasp, approach, lambda: target, up, clearance=0.03, orient=stand_up)
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 

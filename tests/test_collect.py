@@ -15,14 +15,14 @@ import pytest
 import envs  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
-SEED = 11  # seeds 11 and 12 are two consecutive expert successes (slopes of 23 and 22 degrees)
+SEED = 2  # seeds 2 and 3 are two consecutive expert successes (slopes of 35 and 40 degrees)
 OBS = {"point_cloud": ((1024, 6), np.float32), "robot0_eye_in_hand_image": ((84, 84, 3), np.uint8),
        "robot0_eef_pos": ((3,), np.float32), "robot0_eef_quat": ((4,), np.float32),
        "robot0_gripper_qpos": ((2,), np.float32)}
 
 
-def collect(out, *extra, wait=True):
-    cmd = [sys.executable, "envs/collect.py", "--task", "stack_blocks", "--num-demos", "2", "--seed", str(SEED),
+def collect(out, *extra, wait=True, task="stack_blocks", seed=SEED):
+    cmd = [sys.executable, "envs/collect.py", "--task", task, "--num-demos", "2", "--seed", str(seed),
            "--out", str(out), *extra]
     if not wait:
         return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -77,20 +77,36 @@ def test_resume_kept_the_finished_episode(dataset):
 
 def test_replaying_the_actions_from_the_recorded_seed_succeeds(dataset):
     out, _, _ = dataset
-    env = gym.make("StackBlocks-v1")
+    with h5py.File(out) as f:
+        assert replay_succeeds("StackBlocks-v1", f["data/demo_1"])
+
+
+def replay_succeeds(env_id, group) -> bool:
+    env = gym.make(env_id)
     try:
-        with h5py.File(out) as f:
-            g = f["data/demo_1"]
-            obs, _ = env.reset(seed=int(g.attrs["seed"]))
-            np.testing.assert_array_equal(obs["point_cloud"][0].numpy(), g["obs/point_cloud"][0])
-            for a in g["actions"][:]:
-                obs, _, _, _, info = env.step(a)
-        assert bool(info["success"][0])
+        obs, _ = env.reset(seed=int(group.attrs["seed"]))
+        np.testing.assert_array_equal(obs["point_cloud"][0].numpy(), group["obs/point_cloud"][0])
+        for a in group["actions"][:]:
+            obs, _, _, _, info = env.step(a)
+        return bool(info["success"][0])
     finally:
         env.close()
 
 
-def test_unbuilt_task_is_refused_before_work(tmp_path):
-    res = subprocess.run([sys.executable, "envs/collect.py", "--task", "assembly", "--num-demos", "1", "--out",
+@pytest.mark.parametrize("task,env_id,seed", [("storing_toys", "StoringToys-v1", 0), ("assembly", "Assembly-v1", 0)])
+def test_other_tasks_collect_and_replay(tmp_path, task, env_id, seed):
+    out = tmp_path / f"{task}.hdf5"
+    res = collect(out, task=task, seed=seed)
+    assert res.returncode == 0, res.stderr[-3000:]
+    with h5py.File(out) as f:
+        assert json.loads(f["data"].attrs["env_args"])["env_name"] == env_id and list(f["data"]) == ["demo_0", "demo_1"]
+        for key, (shape, dtype) in OBS.items():
+            arr = f["data/demo_0/obs"][key]
+            assert arr.shape[1:] == shape and arr.dtype == dtype, key
+        assert replay_succeeds(env_id, f["data/demo_1"])
+
+
+def test_unbuilt_expert_is_refused_before_work(tmp_path):
+    res = subprocess.run([sys.executable, "envs/collect.py", "--task", "bottle_place", "--num-demos", "1", "--out",
                           str(tmp_path / "a.hdf5")], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode != 0 and "not built yet" in res.stderr and not (tmp_path / "a.hdf5").exists()

@@ -1,3 +1,3 @@
 """The paper's four real-world tasks as ManiSkill environments (importing registers them)."""
 
-from envs.tasks import assembly, stack_blocks, storing_toys  # noqa: F401
+from envs.tasks import assembly, bottle_place, stack_blocks, storing_toys  # noqa: F401
