@@ -55,34 +55,80 @@ PRE_GRASP = 0.05  # m back along the approach before and after a grasp
 JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint (0.5 rad/s; the firmware allows 3)
 
 
-def via_joints(env, waypoints) -> Iterator[np.ndarray]:
-    """Go through tcp waypoints [(T_world, gripper, hold_steps)] by interpolating in joint space.
+def solve_pose(env, T_world: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
+    """Joints for a world-frame tcp pose: from q_seed, else from fixed seeds and the IK atlas's nearest."""
+    u = env.unwrapped
+    T = np.linalg.inv(u.base_pose.to_transformation_matrix()) @ T_world
+    result = u.ik.solve(T[None], q_seed)
+    if not result.ok:
+        result = u.ik.solve(T[None], q_seed, extra_seeds=np.vstack([_SEEDS, u.ik.nearby_seeds(T)]))
+    return result.q[0]
 
-    Each waypoint is solved once (from the previous solution, else from several seeds); the 10-D actions are
-    the forward kinematics of the interpolated joints, so every intermediate pose is reachable and consecutive
-    poses never change IK branch.
+
+def solve_along(env, T_from: np.ndarray, T_to: np.ndarray, q_from: np.ndarray, steps: int = 5) -> np.ndarray:
+    """Joints for T_to reached by continuation from (T_from, q_from) in small Cartesian steps, so they stay on
+    q_from's branch (a plain solve may land on another branch and swing the arm next to the object)."""
+    u = env.unwrapped
+    base_inv = np.linalg.inv(u.base_pose.to_transformation_matrix())
+    q = q_from
+    for s in np.linspace(0, 1, steps + 1)[1:]:
+        T = T_to.copy()
+        T[:3, 3] = (1 - s) * T_from[:3, 3] + s * T_to[:3, 3]
+        result = u.ik.solve((base_inv @ T)[None], q)
+        if result.pos_err[0] > 0.002:
+            return solve_pose(env, T_to, q)
+        q = result.q[0]
+    return q
+
+
+def via_joints(env, waypoints) -> Iterator[np.ndarray]:
+    """Go through tcp waypoints [(T_world, gripper, hold_steps[, q])] by interpolating in joint space.
+
+    Each waypoint is solved once (from the previous solution, else from several seeds), unless its joints q
+    are given; the 10-D actions are the forward kinematics of the interpolated joints, so every intermediate
+    pose is reachable and consecutive poses never change IK branch.
     """
     u = env.unwrapped
     base = u.base_pose.to_transformation_matrix()
-    base_inv = np.linalg.inv(base)
     q = u._joint_target.copy()
-    for T_world, gripper, hold_steps in waypoints:
-        T = base_inv @ T_world
-        result = u.ik.solve(T[None], q)
-        if not result.ok:
-            result = u.ik.solve(T[None], q, extra_seeds=np.vstack([_SEEDS, u.ik.nearby_seeds(T)]))
-        q_next = result.q[0]
-        n = max(1, math.ceil(np.abs(q_next - q).max() / JOINT_SPEED))
-        for i in range(1, n + 1 + hold_steps):
-            qi = q + (q_next - q) * min(i, n) / n
-            yield pose_action(base @ u.ik.forward(qi), gripper)
+    for T_world, gripper, hold_steps, *given in waypoints:
+        q_next = given[0] if given else solve_pose(env, T_world, q)
+        path = [q] + _clear_path(u, q, q_next)
+        for a, b in zip(path[:-1], path[1:]):
+            n = max(1, math.ceil(np.abs(b - a).max() / JOINT_SPEED))
+            for i in range(1, n + 1):
+                yield pose_action(base @ u.ik.forward(a + (b - a) * i / n), gripper)
+        for _ in range(hold_steps):
+            yield pose_action(base @ u.ik.forward(q_next), gripper)
         q = q_next
 
 
-def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025, orient=None) -> Iterator[np.ndarray]:
+def _clear_path(u, q0: np.ndarray, q1: np.ndarray, depth: int = 0) -> list[np.ndarray]:
+    """Joint via points from q0 to q1 (q1 included) whose straight joint-space segments keep the tcp above its
+    endpoints, less 1 cm: a big change of arm configuration would otherwise swing the tool through the scene.
+    A dipping segment is split at a via point lifted 6 cm above its middle."""
+    s = np.linspace(0, 1, 12)[:, None]
+    z = u.ik.forward(q0 + (q1 - q0) * s)[:, 2, 3]
+    if z.min() >= min(z[0], z[-1]) - 0.01 or depth >= 3:
+        return [q1]
+    q_mid = (q0 + q1) / 2
+    T = u.ik.forward(q_mid)
+    T[2, 3] = max(T[2, 3], min(z[0], z[-1])) + 0.06
+    result = u.ik.solve(T[None], q_mid)
+    if not result.ok and "jumps" not in result.message:
+        return [q1]
+    via = result.q[0]
+    return _clear_path(u, q0, via, depth + 1) + _clear_path(u, via, q1, depth + 1)
+
+
+def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025, orient=None,
+                   reconfigure=False) -> Iterator[np.ndarray]:
     """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
     then set it down upright with its centre at ``place_at()`` (called after the lift) from ``clearance`` above,
-    release and back off. ``orient(R, in_hand)`` may replace the upright block's rotation R (to fit a slot, to stand a bottle up).
+    release and back off. ``orient(R, in_hand)`` may replace the upright block's rotation R (to fit a slot, to
+    stand a bottle up). With ``reconfigure`` the grasp may need joints far from the current ones: it is solved
+    first and the approach (from above the pre-grasp pose) from its joints, so the arm changes configuration
+    high above the object, not next to it.
 
     The place pose is computed from where the block actually sits in the hand, so the block, not the tcp,
     lands on the target. Heights stay low: with J5 limited to +-70 deg the PIPER points straight down only
@@ -90,10 +136,19 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     """
     u = env.unwrapped
     pre = T_grasp.copy()
-    pre[:3, 3] += PRE_GRASP * np.asarray(approach)
+    pre[:3, 3] += (PRE_GRASP / 2 if reconfigure else PRE_GRASP) * np.asarray(approach)  # a far branch has less room
     lift = T_grasp.copy()
     lift[:3, 3] += 0.03 * np.asarray(approach) + 0.03 * up
-    yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, 0), (T_grasp, CLOSED, 5), (lift, CLOSED, 0)])
+    if reconfigure:
+        q_grasp = solve_pose(env, T_grasp, u._joint_target)
+        q_pre = solve_along(env, T_grasp, pre, q_grasp)
+        q_high = q_pre.copy()
+        q_high[1] = max(q_high[1] - 0.2, 0.0)  # the shoulder back: the tcp about 6 cm straight above pre
+        high = u.base_pose.to_transformation_matrix() @ u.ik.forward(q_high)
+        yield from via_joints(env, [(high, OPEN, 0, q_high), (pre, OPEN, 0, q_pre),
+                                    (T_grasp, OPEN, 0, q_grasp), (T_grasp, CLOSED, 5, q_grasp), (lift, CLOSED, 0)])
+    else:
+        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, 0), (T_grasp, CLOSED, 5), (lift, CLOSED, 0)])
     in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
     T_block = np.eye(4)
     T_block[:3, :3] = align_to(block.pose.to_transformation_matrix()[0].cpu().numpy()[:3, :3], up)
@@ -104,9 +159,12 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     above = T_place.copy()
     above[:3, 3] += clearance * up
     yield from via_joints(env, [(above, CLOSED, 3)])
-    # settled above the target: take out what slip and tracking error left, so the block lands where it should
-    miss = T_block[:3, 3] + clearance * up - actor_matrix(block)[:3, 3]
-    T_place[:3, 3] += miss - (miss @ up) * up
+    # settled above the target: re-plan from the in-hand pose as it is now (the block may have turned in the
+    # fingers) and take out the arm's tracking error, so the block, not the tcp, lands where it should
+    tcp = u.tcp_matrix()
+    T_place = T_block @ np.linalg.inv(np.linalg.inv(tcp) @ actor_matrix(block))
+    lag = above[:3, 3] - tcp[:3, 3]
+    T_place[:3, 3] += lag - (lag @ up) * up
     retreat = T_place.copy()
     retreat[:3, 3] += 0.025 * up
     yield from via_joints(env, [(T_place, CLOSED, 0), (T_place, OPEN, 4), (retreat, OPEN, 0)])
@@ -271,14 +329,11 @@ BOTTLE_LEAN = math.radians(45)  # the tool leans this far from vertical towards 
 
 
 def bottle_place_expert(env) -> Iterator[np.ndarray]:
-    """BottlePlace-v1 - work in progress, not registered in EXPERTS: the turn of stage 1 works, the leaning
-    pinch of stage 2 misses the bottle (0 of seeds 0-5 succeed).
-
-    The only grasp that can stand the bottle up within the PIPER's reach pinches the body from
+    """BottlePlace-v1. The only grasp that can stand the bottle up within the PIPER's reach pinches the body from
     above with the tool leaning towards the bottom, which must then point away from the robot. So: if it does
     not, turn the lying bottle about the vertical first (a straight-down pinch, set down again); then the
     leaning pinch, and set it down upright on the mat."""
-    from envs.tasks.bottle_place import BODY_HALF, BODY_R, MAT_HALF
+    from envs.tasks.bottle_place import BODY_HALF, MAT_HALF
 
     u = env.unwrapped
     tilt = u.base_pose.to_transformation_matrix()
@@ -290,7 +345,7 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
         centre = B[:3, 3]
         closing = horizontal(np.cross(up, B[:3, 2]), up)
         for sign in (1.0, -1.0):
-            T_grasp = frame(-up, sign * closing, centre + up * 0.004)
+            T_grasp = frame(-up, sign * closing, centre + up * 0.007)  # fingertips clear of the table
             lifted = T_grasp.copy()
             lifted[:3, 3] += 0.03 * up
             turned = about_up(lifted, up, turn, centre)
@@ -300,15 +355,17 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
         down[:3, 3] -= 0.028 * up
         pre = T_grasp.copy()
         pre[:3, 3] += PRE_GRASP * up
+        away = down.copy()
+        away[:3, 3] += 0.06 * up  # straight up, clear of the bottle, before the arm turns into the next grasp
         yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, 0), (T_grasp, CLOSED, 5), (lifted, CLOSED, 0),
-                                    (turned, CLOSED, 0), (down, CLOSED, 0), (down, OPEN, 3), (turned, OPEN, 0)])
+                                    (turned, CLOSED, 0), (down, CLOSED, 0), (down, OPEN, 3), (away, OPEN, 0)])
         B = actor_matrix(u.bottle)
     axis = B[:3, 2]
     bottom_dir = horizontal(-axis, up)
     approach = math.cos(BOTTLE_LEAN) * up - math.sin(BOTTLE_LEAN) * bottom_dir  # out of the bottle, up and back
     closing = horizontal(np.cross(up, axis), up)
     closing = closing if closing @ tilt[:3, 1] >= 0 else -closing
-    T_grasp = frame(-approach, closing, B[:3, 3] + axis * 0.015 + up * 0.004)
+    T_grasp = frame(-approach, closing, B[:3, 3] + up * 0.006)  # at the centre: no torque to turn it
     mat = (tilt @ np.r_[u.mat_p, 1.0])[:3]
     target = mat + up * (2 * MAT_HALF[2] + BODY_HALF + 0.003)
 
@@ -325,11 +382,13 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
                 return T[:3, :3]
         return R0
 
-    yield from pick_and_place(env, u.bottle, T_grasp, approach, lambda: target, up, clearance=0.03, orient=stand_up)
+    yield from pick_and_place(env, u.bottle, T_grasp, approach, lambda: target, up, clearance=0.03, orient=stand_up,
+                              reconfigure=True)
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
-EXPERTS = {"StackBlocks-v1": stack_blocks_expert, "StoringToys-v1": storing_toys_expert, "Assembly-v1": assembly_expert}
+EXPERTS = {"StackBlocks-v1": stack_blocks_expert, "StoringToys-v1": storing_toys_expert, "BottlePlace-v1": bottle_place_expert,
+           "Assembly-v1": assembly_expert}
 
 
 def run_expert(env, seed: int, on_step=None) -> tuple[bool, list[np.ndarray]]:

@@ -1,5 +1,5 @@
-"""BottlePlace-v1: an irregular bottle lies on the table in a random orientation; success only when it stands
-upright (bottom down) on the mat."""
+"""BottlePlace-v1: an irregular bottle (a flat flask: it lies on a wide face instead of rolling away) lies on the
+table in a random orientation; success only when it stands upright (bottom down) on the mat."""
 
 from __future__ import annotations
 
@@ -13,29 +13,32 @@ from mani_skill.utils.registration import register_env
 from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, rot_y, rot_z, set_actor
 from envs.twin import PiperTwinEnv
 
-#: the bottle's parts along its axis (z, bottom to cap): (radius, centre z, half-length) in m; the actor's origin
-#: is the centre of the body, the bottom at z = -BODY_HALF
-BODY_R, BODY_HALF = 0.021, 0.04
-PARTS = [(BODY_R, 0.0, BODY_HALF), (0.015, 0.048, 0.008), (0.009, 0.068, 0.012), (0.0105, 0.083, 0.005)]
-COLOURS = [[0.2, 0.6, 0.85, 1], [0.2, 0.6, 0.85, 1], [0.85, 0.9, 0.95, 1], [0.9, 0.2, 0.2, 1]]
+#: the bottle's frame: z its axis (bottom to cap), origin at the body's centre, bottom at z = -BODY_HALF.
+#: A flat body (half-extents along x, y, z), then round parts: (radius, centre z, half-length) in m
+BODY = (0.022, 0.014, 0.04)
+BODY_HALF = BODY[2]
+PARTS = [(0.013, 0.047, 0.007), (0.009, 0.066, 0.012), (0.0105, 0.081, 0.005)]
+COLOURS = [[0.2, 0.6, 0.85, 1], [0.85, 0.9, 0.95, 1], [0.9, 0.2, 0.2, 1]]
 MAT_HALF = (0.06, 0.06, 0.002)  # m
 
 
-@register_env("BottlePlace-v1", max_episode_steps=300)
+@register_env("BottlePlace-v1", max_episode_steps=400)  # two picks: turn, then stand up
 class BottlePlaceEnv(PiperTwinEnv):
-    """Randomised per episode: the bottle's place (within 4 cm), heading (full turn) and roll about its axis;
-    the mat on the other side within 3 cm."""
+    """Randomised per episode: the bottle's place (within 4 cm), heading (full turn), the wide face it lies on;
+    the mat on the other side within 3 cm, its yaw."""
 
     def _load_objects(self, options):
         b = self.scene.create_actor_builder()
+        b.add_box_collision(half_size=BODY, material=GRIP, density=300)
+        b.add_box_visual(half_size=BODY, material=material([0.2, 0.6, 0.85, 1]))
         along_z = quat_from_matrix(rot_y(-math.pi / 2))  # SAPIEN cylinders lie along x
         for (r, zc, half), rgba in zip(PARTS, COLOURS):
             pose = sapien.Pose([0, 0, zc], along_z)
             b.add_cylinder_collision(pose, radius=r, half_length=half, material=GRIP, density=300)
             b.add_cylinder_visual(pose, radius=r, half_length=half, material=material(rgba))
-        # a label patch on one side, so the bottle's roll shows in the cloud and the wrist image
-        label = sapien.Pose([BODY_R - 0.001, 0, 0])
-        b.add_box_visual(label, half_size=[0.0015, 0.012, 0.02], material=material([0.95, 0.85, 0.2, 1]))
+        # a label on one wide face, so which face is up shows in the cloud and the wrist image
+        label = sapien.Pose([0, BODY[1], 0])
+        b.add_box_visual(label, half_size=[0.016, 0.0008, 0.022], material=material([0.95, 0.85, 0.2, 1]))
         b.initial_pose = sapien.Pose([0.3, 0.1, 0.3])
         self.bottle = b.build(name="bottle")
         b = self.scene.create_actor_builder()
@@ -47,10 +50,11 @@ class BottlePlaceEnv(PiperTwinEnv):
     def _initialize_objects(self, options):
         rng = self._episode_rng
         side = 1.0 if rng.uniform() < 0.5 else -1.0
-        p = np.array([0.3, 0.09 * side, BODY_R + 1e-3]) + np.r_[rng.uniform(-0.04, 0.04, 2), 0]
-        heading, roll = rng.uniform(-math.pi, math.pi, 2)
-        # lying: its axis horizontal along the heading, turned about that axis by roll
-        set_actor(self, self.bottle, p, rot_z(heading) @ rot_y(math.pi / 2) @ rot_z(roll))
+        p = np.array([0.3, 0.09 * side, BODY[1] + 1e-3]) + np.r_[rng.uniform(-0.04, 0.04, 2), 0]
+        heading = rng.uniform(-math.pi, math.pi)
+        face = math.pi / 2 if rng.uniform() < 0.5 else -math.pi / 2  # label up or down
+        # lying: its axis horizontal along the heading, a wide face (normal y) down
+        set_actor(self, self.bottle, p, rot_z(heading) @ rot_y(math.pi / 2) @ rot_z(face))
         self.mat_p = np.array([0.27, -0.12 * side, 0.0]) + np.r_[rng.uniform(-0.03, 0.03, 2), 0]
         self.mat.set_pose(self.on_table(self.mat_p.tolist(), quat_from_matrix(rot_z(rng.uniform(-0.3, 0.3)))))
 
