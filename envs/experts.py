@@ -105,19 +105,15 @@ def via_joints(env, waypoints) -> Iterator[np.ndarray]:
 
 def _clear_path(u, q0: np.ndarray, q1: np.ndarray, depth: int = 0) -> list[np.ndarray]:
     """Joint via points from q0 to q1 (q1 included) whose straight joint-space segments keep the tcp above its
-    endpoints, less 1 cm: a big change of arm configuration would otherwise swing the tool through the scene.
-    A dipping segment is split at a via point lifted 6 cm above its middle."""
+    endpoints, less 1 cm: a big change of arm configuration would otherwise swing the tool (and what it holds)
+    through the scene. A dipping segment is split at its middle with the shoulder drawn back by 0.2 rad, which
+    lifts the tcp about 6 cm."""
     s = np.linspace(0, 1, 12)[:, None]
     z = u.ik.forward(q0 + (q1 - q0) * s)[:, 2, 3]
     if z.min() >= min(z[0], z[-1]) - 0.01 or depth >= 3:
         return [q1]
-    q_mid = (q0 + q1) / 2
-    T = u.ik.forward(q_mid)
-    T[2, 3] = max(T[2, 3], min(z[0], z[-1])) + 0.06
-    result = u.ik.solve(T[None], q_mid)
-    if not result.ok and "jumps" not in result.message:
-        return [q1]
-    via = result.q[0]
+    via = (q0 + q1) / 2
+    via[1] = max(via[1] - 0.2, 0.0)
     return _clear_path(u, q0, via, depth + 1) + _clear_path(u, via, q1, depth + 1)
 
 
@@ -143,7 +139,7 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
         q_grasp = solve_pose(env, T_grasp, u._joint_target)
         q_pre = solve_along(env, T_grasp, pre, q_grasp)
         q_high = q_pre.copy()
-        q_high[1] = max(q_high[1] - 0.2, 0.0)  # the shoulder back: the tcp about 6 cm straight above pre
+        q_high[1] = max(q_high[1] - 0.2, 0.0)  # the shoulder back: the tcp about 6 cm above pre
         high = u.base_pose.to_transformation_matrix() @ u.ik.forward(q_high)
         yield from via_joints(env, [(high, OPEN, 0, q_high), (pre, OPEN, 0, q_pre),
                                     (T_grasp, OPEN, 0, q_grasp), (T_grasp, CLOSED, 5, q_grasp), (lift, CLOSED, 0)])
