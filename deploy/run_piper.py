@@ -1,15 +1,24 @@
 """Run a trained E3Flow policy on the AgileX PIPER, or on its twin through the same code path.
 
-    python deploy/run_piper.py --checkpoint runs/stack_blocks --can can0        # the real arm
+    python deploy/run_piper.py --checkpoint runs/stack_blocks --can can0          # the real arm
     python deploy/run_piper.py --checkpoint runs/stack_blocks --sim StackBlocks-v1
-    python deploy/run_piper.py --checkpoint runs/stack_blocks --dry-run         # virtual CAN bus
+    python deploy/run_piper.py --checkpoint runs/stack_blocks --dry-run           # virtual CAN bus, simulated arm
+
+All three run deploy/loop.py: policy chunk -> IK -> ruckig at 200 Hz -> safety layer -> backend, parking
+before the motors are disabled. ``--sim`` drives the twin's joints (sim time) and reports success;
+``--dry-run`` drives piper_sdk over python-can's virtual bus, where deploy/sim_arm.py answers like the arm
+(real time), with the twin rendering the cameras at the simulated arm's joints. The real arm needs
+``--cameras FILE`` (RealSense serials and the head camera's extrinsic, see deploy/cameras.py).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,17 +26,90 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True, type=Path, help="run folder with config.json + model.safetensors")
     p.add_argument("--can", default="can0", help="SocketCAN interface of the arm (default: %(default)s)")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--sim", metavar="TASK", help="drive the ManiSkill twin of TASK instead of the arm")
+    mode.add_argument("--sim", metavar="TASK", help="drive the ManiSkill twin of TASK (an env id) instead of the arm")
     mode.add_argument("--dry-run", action="store_true", help="python-can virtual bus with a simulated arm")
+    p.add_argument("--task", default="StackBlocks-v1", help="twin scene for --dry-run's cameras (default: %(default)s)")
+    p.add_argument("--cameras", type=Path, help="camera config JSON for the real rig (deploy/cameras.py)")
+    p.add_argument("--max-steps", type=int, default=300, help="policy steps (10 Hz) per episode")
+    p.add_argument("--seed", type=int, default=100000, help="twin episode seed (default: %(default)s)")
     return p
+
+
+def twin_observer(env, sync_to=None):
+    """The policy observation from the twin; with ``sync_to`` (a backend) the twin's robot is first set to that
+    arm's measured joints, so its cameras see the arm where it is."""
+    import torch
+
+    from e3flow.evaluate import to_policy_obs
+
+    u = env.unwrapped
+
+    def observe():
+        if sync_to is not None:
+            s = sync_to.state()
+            u.agent.robot.set_qpos(torch.tensor([[*s.q, s.finger, s.finger]], dtype=torch.float32))
+        return to_policy_obs(u.get_obs())
+
+    return observe
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if not (args.checkpoint / "config.json").is_file():
-        raise SystemExit(f"--checkpoint {args.checkpoint}: no config.json there")
-    print("deploy/run_piper.py: the control loop is not built yet (issue 9)", file=sys.stderr)
-    return 2
+    from e3flow.cli import checkpoint_folder
+
+    folder = checkpoint_folder(args.checkpoint)
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    import envs  # noqa: F401  (Vulkan driver, registrations)
+    from deploy.backends import PiperSDKBackend, TwinBackend
+    from deploy.loop import DeployLoop, SimClock, WallClock
+    from e3flow.policy import E3FlowPolicy
+
+    torch.set_num_threads(1)
+    policy = E3FlowPolicy.from_pretrained(folder).eval()
+    n_obs = policy.config.n_obs_steps
+    arm = None
+    if args.sim:
+        env = gym.make(args.sim, action_mode="joint")
+        env.reset(seed=args.seed)
+        backend = TwinBackend(env)
+        u = env.unwrapped
+        loop = DeployLoop(policy, backend, twin_observer(env), clock=SimClock(backend), n_obs_steps=n_obs,
+                          base_from_world=np.linalg.inv(u.base_pose.to_transformation_matrix()),
+                          is_success=lambda: bool(u.evaluate()["success"][0]))
+    elif args.dry_run:
+        from deploy.sim_arm import SimulatedPiper
+        from envs.piper import READY_QPOS
+
+        channel = "piper_dry_run"
+        arm = SimulatedPiper(channel, READY_QPOS)
+        env = gym.make(args.task)
+        env.reset(seed=args.seed)
+        backend = PiperSDKBackend(channel, virtual=True)
+        loop = DeployLoop(policy, backend, twin_observer(env, sync_to=backend), clock=WallClock(), n_obs_steps=n_obs)
+    else:
+        from deploy.cameras import RealSenseRig
+
+        if args.cameras is None:
+            raise SystemExit("the real arm needs --cameras FILE (serials and the head camera's extrinsic)")
+        backend = PiperSDKBackend(args.can)
+        rig = RealSenseRig.from_file(args.cameras)
+        loop = DeployLoop(policy, backend, rig.observer(backend), clock=WallClock(), n_obs_steps=n_obs)
+    try:
+        result = loop.run(args.max_steps)
+    finally:
+        if arm is not None:
+            arm.close()
+    summary = {"mode": "sim" if args.sim else "dry-run" if args.dry_run else "piper", "steps": result.steps,
+               "chunks": result.chunks, "refused_chunks": len(result.refused_chunks), "success": result.success,
+               "parked": result.parked, "stopped_by": result.stopped_by,
+               "inference_ms_median": float(np.median(result.inference_ms)) if result.inference_ms else None}
+    if result.refused_chunks:
+        summary["first_refusal"] = result.refused_chunks[0]
+    print(json.dumps(summary))
+    return 0 if result.parked and not result.stopped_by else 1
 
 
 if __name__ == "__main__":

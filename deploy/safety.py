@@ -23,7 +23,7 @@ class SafetyError(RuntimeError):
 
 @dataclass(frozen=True)
 class SafetyLimits:
-    q_lo: tuple  # rad, per joint (the URDF's limits, less ``margin``)
+    q_lo: tuple  # rad, per joint: the URDF's (= the SDK's) limits, which the IK also keeps, less any margin
     q_hi: tuple
     max_step: float = 0.015  # rad per 200 Hz tick for any joint (3 rad/s, the firmware's cap)
     tcp_lo: tuple = (-0.05, -0.45, 0.003)  # m, base frame: the table top is z = 0
@@ -42,7 +42,7 @@ class SafetyLayer:
         self.last_command_t: float | None = None
 
     @classmethod
-    def for_piper(cls, margin: float = 0.002, **overrides) -> "SafetyLayer":
+    def for_piper(cls, margin: float = 0.0, **overrides) -> "SafetyLayer":
         from deploy.ik import PiperIK
 
         ik = PiperIK()
@@ -73,12 +73,14 @@ class SafetyLayer:
                               f"(limit {self.limits.stale_command_s} s)")
 
     # ---- targets -----------------------------------------------------------------------------------------------
-    def check(self, q_target, now: float) -> np.ndarray:
-        """The target to send this tick, unchanged, or SafetyError naming what is wrong."""
+    def check(self, q_target, now: float, watchdog: bool = True) -> np.ndarray:
+        """The target to send this tick, unchanged, or SafetyError naming what is wrong. ``watchdog=False``
+        (parking only) skips the staleness checks: the way home must not stop half-way."""
         q = np.asarray(q_target, float).reshape(-1)
         if q.shape != (6,) or not np.isfinite(q).all():
             raise SafetyError(f"joint target must be 6 finite values, got {np.asarray(q_target).tolist()}")
-        self.check_fresh(now)
+        if watchdog:
+            self.check_fresh(now)
         for i in np.flatnonzero((q < self.q_lo) | (q > self.q_hi)):
             raise SafetyError(f"joint{i + 1} target {q[i]:.4f} rad is outside its limits "
                               f"[{self.q_lo[i]:.4f}, {self.q_hi[i]:.4f}]")

@@ -89,10 +89,7 @@ def _eval(args: argparse.Namespace) -> int:
     from e3flow.train import TASK_ENVS
 
     run = Path(args.checkpoint)
-    folder = next((f for f in (run / "checkpoints" / "best", run / "checkpoints" / "last", run)
-                   if (f / "config.json").is_file()), None)
-    if folder is None:
-        raise SystemExit(f"--checkpoint {run}: no config.json in it or in its checkpoints/best or checkpoints/last")
+    folder = checkpoint_folder(run)
     task = args.task
     if task is None:
         cfg_file = run / "train_config.json"
@@ -105,6 +102,18 @@ def _eval(args: argparse.Namespace) -> int:
                        max_steps=args.max_steps)
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=2))
     return 0
+
+
+def checkpoint_folder(run) -> "Path":
+    """A run folder -> its checkpoints/best, else checkpoints/last, else the folder itself (with config.json)."""
+    from pathlib import Path
+
+    run = Path(run)
+    folder = next((f for f in (run / "checkpoints" / "best", run / "checkpoints" / "last", run)
+                   if (f / "config.json").is_file()), None)
+    if folder is None:
+        raise SystemExit(f"--checkpoint {run}: no config.json in it or in its checkpoints/best or checkpoints/last")
+    return folder
 
 
 def _job_arguments(p: argparse.ArgumentParser) -> None:

@@ -53,6 +53,7 @@ if [ -z "$PY" ]; then
   PY="$(pick_python || true)"
   [ -n "$PY" ] || { echo "[setup] need Python 3.11 or 3.12 with venv (set E3FLOW_PYTHON)" >&2; exit 1; }
 fi
+apt_install libusb-1.0-0  # pyrealsense2 (the real rig's cameras, extra [hardware]) links against it
 
 # ---- 2. Vulkan driver ------------------------------------------------------------------------------------
 # The stock mesa-vulkan-drivers also brings every library the backported lavapipe links against.

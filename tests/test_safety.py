@@ -24,8 +24,8 @@ def test_small_steps_inside_the_limits_pass_unchanged(safety):
 
 def test_out_of_limit_target_is_refused_naming_the_joint(safety):
     q = READY_QPOS.copy()
-    q[4] = 1.2195  # J5 stops at 1.22 rad; the layer keeps 0.002 rad (the ready pose sits at 1.2171)
-    with pytest.raises(SafetyError, match="joint5 target 1.2195 rad is outside"):
+    q[4] = 1.2205  # J5 stops at 1.22 rad (the ready pose sits at 1.2171)
+    with pytest.raises(SafetyError, match="joint5 target 1.2205 rad is outside"):
         safety.check(q, 0.0)
     with pytest.raises(SafetyError, match="6 finite values"):
         safety.check([0, 0, np.nan, 0, 0, 0], 0.0)

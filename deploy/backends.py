@@ -1,0 +1,111 @@
+"""The arm behind one interface: the real PIPER through piper_sdk, or the ManiSkill twin.
+
+    backend.connect(); backend.enable()
+    state = backend.state()                 # ArmState(t, q (6,) rad, finger (m, per finger))
+    backend.command(q, finger)              # one 200 Hz tick's joint target (already checked by the safety layer)
+    backend.disable(); backend.close()      # only after parking
+
+Units on the wire (piper_sdk 0.6): joints in 0.001 deg, gripper opening (both fingers together) in 0.001 mm.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ArmState:
+    t: float  # s, when the feedback was measured (time.time() for the real arm, sim time for the twin)
+    q: np.ndarray  # (6,) rad
+    finger: float  # m, opening of each finger (half the gripper's total)
+
+
+def to_mdeg(q) -> list[int]:
+    """rad -> the SDK's integer 0.001 deg."""
+    return [round(math.degrees(float(x)) * 1000) for x in q]
+
+
+class PiperSDKBackend:
+    """The real arm over SocketCAN (``can_name``), or with ``virtual`` python-can's in-process virtual bus (where
+    deploy/sim_arm.py plays the arm)."""
+
+    GRIPPER_EFFORT = 1000  # 0.001 N m: 1 N m, gentle
+
+    def __init__(self, can_name: str = "can0", virtual: bool = False, speed_percent: int = 100):
+        self.can_name, self.virtual, self.speed_percent = can_name, virtual, speed_percent
+        self.piper = None
+
+    def connect(self) -> None:
+        from piper_sdk import C_PiperInterface_V2
+
+        if self.virtual:
+            self.piper = C_PiperInterface_V2(self.can_name, judge_flag=False, can_auto_init=False)
+            self.piper.CreateCanBus(self.can_name, bustype="virtual", judge_flag=False)
+        else:
+            self.piper = C_PiperInterface_V2(self.can_name, judge_flag=True)
+        self.piper.ConnectPort()
+
+    def enable(self, timeout: float = 5.0) -> None:
+        deadline = time.time() + timeout
+        while not self.piper.EnablePiper():
+            if time.time() > deadline:
+                raise TimeoutError(f"{self.can_name}: the arm's motors did not report enabled within {timeout} s")
+            time.sleep(0.01)
+        self.piper.MotionCtrl_2(0x01, 0x01, self.speed_percent, 0x00)  # CAN command mode, joint moves
+
+    def state(self) -> ArmState:
+        msgs = self.piper.GetArmJointMsgs()
+        js = msgs.joint_state
+        mdeg = [js.joint_1, js.joint_2, js.joint_3, js.joint_4, js.joint_5, js.joint_6]
+        opening_um = self.piper.GetArmGripperMsgs().gripper_state.grippers_angle
+        return ArmState(float(msgs.time_stamp), np.radians(np.asarray(mdeg, float) / 1000.0), opening_um / 2e6)
+
+    def command(self, q, finger: float) -> None:
+        self.piper.JointCtrl(*to_mdeg(q))
+        self.piper.GripperCtrl(round(2 * max(float(finger), 0.0) * 1e6), self.GRIPPER_EFFORT, 0x01, 0)
+
+    def disable(self, timeout: float = 5.0) -> None:
+        deadline = time.time() + timeout
+        while self.piper.DisablePiper() and time.time() < deadline:
+            time.sleep(0.01)
+
+    def close(self) -> None:
+        if self.piper is not None:
+            self.piper.DisconnectPort()
+
+
+class TwinBackend:
+    """The ManiSkill twin (``action_mode="joint"``) as an arm: 200 Hz targets are collected and every 20th one
+    steps the 10 Hz env, so time is the simulation's own."""
+
+    def __init__(self, env, ticks_per_step: int = 20):
+        if env.unwrapped.action_mode != "joint":
+            raise ValueError("TwinBackend needs the env made with action_mode='joint'")
+        self.env, self.ticks_per_step = env, ticks_per_step
+        self.t, self._ticks, self.last_obs, self.last_info = 0.0, 0, None, None
+
+    def connect(self) -> None:
+        pass
+
+    def enable(self) -> None:
+        pass
+
+    def state(self) -> ArmState:
+        qpos = self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
+        return ArmState(self.t, qpos[:6], float(qpos[6]))
+
+    def command(self, q, finger: float) -> None:
+        self._ticks += 1
+        self.t += 1.0 / (self.ticks_per_step * self.env.unwrapped.control_freq)
+        if self._ticks % self.ticks_per_step == 0:
+            self.last_obs, _, _, _, self.last_info = self.env.step(np.r_[np.asarray(q, float), finger].astype(np.float32))
+
+    def disable(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
