@@ -51,11 +51,12 @@ class IKResult:
 
 class PiperIK:
     def __init__(self, pos_tolerance: float = 5e-4, rot_tolerance: float = np.radians(0.3),
-                 max_step: float = 0.6, max_iterations: int = 60):
+                 max_step: float = 0.6, max_iterations: int = 60, lr: float = 1.0):
         self.chain = pk.build_serial_chain_from_urdf(URDF.read_bytes(), "tcp").to(dtype=torch.float64)
         self.limits = torch.tensor(self.chain.get_joint_limits(), dtype=torch.float64).T  # (6, 2)
         self.pos_tolerance, self.rot_tolerance, self.max_step = pos_tolerance, rot_tolerance, max_step
         self.max_iterations = max_iterations
+        self.lr = lr  # full Gauss-Newton steps: twice as fast as 0.5 from a warm start (benchmarks/deploy_timing.py)
         self._atlas = None
 
     def nearby_seeds(self, T_goal: np.ndarray, k: int = 8) -> np.ndarray:
@@ -97,7 +98,7 @@ class PiperIK:
         ik = pk.PseudoInverseIK(self.chain, joint_limits=self.limits, retry_configs=seeds,
                                 pos_tolerance=self.pos_tolerance, rot_tolerance=self.rot_tolerance,
                                 max_iterations=self.max_iterations, early_stopping_any_converged=extra_seeds is None,
-                                early_stopping_no_improvement=None, lr=0.5)
+                                early_stopping_no_improvement=None, lr=self.lr)
         sol = ik.solve(pk.Transform3d(matrix=T))
         lo, hi = self.limits.numpy().T
         # the solver may overshoot a limit slightly: clamp, then judge the clamped joints by their own FK

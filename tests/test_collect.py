@@ -15,7 +15,7 @@ import pytest
 import envs  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
-SEED = 2  # seeds 2 and 3 are two consecutive expert successes (slopes of 35 and 40 degrees)
+SEED = 1  # seeds 1 and 2 are two consecutive expert successes (slopes of 34 and 35 degrees)
 OBS = {"point_cloud": ((1024, 6), np.float32), "robot0_eye_in_hand_image": ((84, 84, 3), np.uint8),
        "robot0_eef_pos": ((3,), np.float32), "robot0_eef_quat": ((4,), np.float32),
        "robot0_gripper_qpos": ((2,), np.float32)}
@@ -93,7 +93,7 @@ def replay_succeeds(env_id, group) -> bool:
         env.close()
 
 
-@pytest.mark.parametrize("task,env_id,seed", [("storing_toys", "StoringToys-v1", 0), ("assembly", "Assembly-v1", 0)])
+@pytest.mark.parametrize("task,env_id,seed", [("storing_toys", "StoringToys-v1", 1), ("assembly", "Assembly-v1", 0)])
 def test_other_tasks_collect_and_replay(tmp_path, task, env_id, seed):
     out = tmp_path / f"{task}.hdf5"
     res = collect(out, task=task, seed=seed)
