@@ -3,6 +3,7 @@
     e3flow train --task stack_blocks --data data/stack_blocks.hdf5 --preset cpu --out runs/stack_blocks
 
 Run folder: ``train_config.json`` (the resolved run settings), ``log.jsonl`` (one line per logged step/epoch),
+``tensorboard/`` (TensorBoard event files: per-step loss, grad norm, lr; per-epoch records),
 ``checkpoints/last/`` and ``checkpoints/best/`` (``config.json`` + ``model.safetensors`` of the EMA policy, which
 ``E3FlowPolicy.from_pretrained`` and ``e3flow eval`` load) and ``checkpoints/last/training_state.pt`` (optimizer,
 scheduler, raw weights, EMA, RNG states, step, epoch; loaded with ``weights_only=True``).
@@ -169,6 +170,19 @@ class Trainer:
     def log(self, record: dict) -> None:
         with open(self.out / "log.jsonl", "a") as f:
             f.write(json.dumps(record) + "\n")
+        for key, value in record.items():
+            if key not in ("epoch", "step"):
+                self.tensorboard.add_scalar(f"epoch/{key}", value, record["step"])
+        self.tensorboard.flush()
+
+    @property
+    def tensorboard(self):
+        """RUN/tensorboard/: per-step loss, grad norm, lr and the per-epoch records (``tensorboard --logdir RUN``)."""
+        if getattr(self, "_tensorboard", None) is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tensorboard = SummaryWriter(str(self.out / "tensorboard"), purge_step=self.step or None)
+        return self._tensorboard
 
     # ---- the loop ----------------------------------------------------------------------------------------
     def train(self) -> dict:
@@ -191,12 +205,15 @@ class Trainer:
                 loss, info = self.policy(batch)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip)
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip))
                 self.optimizer.step()
                 self.scheduler.step()
                 self.ema.update(self.policy)
                 self.step += 1
                 losses.append(info["loss"])
+                self.tensorboard.add_scalar("train/loss", info["loss"], self.step)
+                self.tensorboard.add_scalar("train/grad_norm", grad_norm, self.step)
+                self.tensorboard.add_scalar("train/lr", self.scheduler.get_last_lr()[0], self.step)
                 bar.update(1)
                 bar.set_postfix(loss=f"{info['loss']:.4f}", epoch=self.epoch)
                 out_of_time = cfg.max_minutes is not None and time.monotonic() - t_start > 60 * cfg.max_minutes
@@ -218,4 +235,6 @@ class Trainer:
             if self.epoch % cfg.checkpoint_every == 0 or self.epoch >= cfg.epochs or done:
                 self.save("last")
         bar.close()
+        self.tensorboard.close()
+        self._tensorboard = None
         return {"epoch": self.epoch, "step": self.step, "best_success": self.best}

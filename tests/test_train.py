@@ -94,6 +94,12 @@ def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     assert after < 0.8 * before
     lines = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert lines[-1]["step"] == 12 and (tmp_path / "run" / "checkpoints" / "last" / "model.safetensors").is_file()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tmp_path / "run" / "tensorboard")).Reload()
+    steps = [e.step for e in events.Scalars("train/loss")]
+    assert steps == list(range(1, 13))  # both runs, each step once, across the resume
+    assert {"train/grad_norm", "train/lr", "epoch/loss"} <= set(events.Tags()["scalars"])
 
     res = subprocess.run([sys.executable, "-m", "e3flow", "eval", "--checkpoint", str(tmp_path / "run"),
                           "--episodes", "1", "--max-steps", "9", "--record", "1"],
