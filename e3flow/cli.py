@@ -138,6 +138,51 @@ def _job(args: argparse.Namespace) -> int:
     return 0
 
 
+def _mimicgen_convert_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("inp", metavar="IN.hdf5", help="MimicGen/robomimic file (delta OSC actions, states, model_file)")
+    p.add_argument("out", metavar="OUT.hdf5", help="training file (written atomically; resumes from OUT.parts/)")
+    p.add_argument("--cameras", nargs="+", default=["agentview"], help="cameras fused into the point cloud")
+    p.add_argument("--n-demos", type=int, default=None, help="convert only the first N demos")
+
+
+@command("mimicgen-convert", "MimicGen/robomimic hdf5 -> point clouds, wrist images, absolute actions",
+         _mimicgen_convert_arguments)
+def _mimicgen_convert(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from e3flow.mimicgen import convert
+
+    print(json.dumps(convert(Path(args.inp), Path(args.out), tuple(args.cameras), args.n_demos)))
+    return 0
+
+
+def _mimicgen_eval_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True, help="run folder (checkpoints/best, else checkpoints/last)")
+    p.add_argument("--data", required=True, help="a converted file: its env_args build the robosuite env")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--max-steps", type=int, default=400)
+
+
+@command("mimicgen-eval", "evaluate a checkpoint in robosuite with absolute OSC control (fixed seeds)",
+         _mimicgen_eval_arguments)
+def _mimicgen_eval(args: argparse.Namespace) -> int:
+    import json
+
+    import h5py
+
+    from e3flow.mimicgen import evaluate_robosuite
+    from e3flow.policy import E3FlowPolicy
+
+    with h5py.File(args.data) as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+    policy = E3FlowPolicy.from_pretrained(checkpoint_folder(args.checkpoint)).eval()
+    summary = evaluate_robosuite(policy, env_args, args.episodes, tuple(env_args.get("cameras", ["agentview"])),
+                                 args.max_steps)
+    print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="e3flow", description="E3Flow policy, PIPER twin and deployment tools.")
     parser.add_argument("--version", action="version", version=f"e3flow {__version__}")

@@ -96,7 +96,7 @@ def _init_worker(env_id: str, tilt_deg: float) -> None:
     _ENV = gym.make(env_id, tilt_deg=tilt_deg)
 
 
-def _atomic_savez(path: Path, **arrays) -> None:
+def atomic_savez(path: Path, **arrays) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
     os.close(fd)
     np.savez(tmp, **arrays)
@@ -117,10 +117,10 @@ def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
     success, actions = run_expert(_ENV, seed, on_step=record)
     path = Path(parts_dir) / f"seed_{seed:07d}.npz"
     if success:
-        _atomic_savez(path, success=True, actions=np.asarray(actions, np.float32),
+        atomic_savez(path, success=True, actions=np.asarray(actions, np.float32),
                       **{k: np.stack(v) for k, v in frames.items()})
     else:
-        _atomic_savez(path, success=False, steps=len(actions))
+        atomic_savez(path, success=False, steps=len(actions))
     return seed, success, len(actions)
 
 
@@ -149,8 +149,9 @@ def _finished(parts: Path) -> dict[int, bool]:
     return done
 
 
-def write_dataset(out: Path, parts: Path, seeds: list[int], attempts: int, meta: dict) -> None:
-    """Assemble the kept episodes into OUT (temporary file, then rename)."""
+def write_dataset(out: Path, episodes: list[tuple[dict, Path]], attempts: int, meta: dict) -> None:
+    """Assemble episodes [(demo attrs, .npz with actions and OBS_KEYS)] into OUT (temporary file, then rename);
+    shared with the MimicGen converter."""
     import h5py
 
     fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp")
@@ -160,10 +161,12 @@ def write_dataset(out: Path, parts: Path, seeds: list[int], attempts: int, meta:
             data = f.create_group("data")
             total = 0
             names = []
-            for i, seed in enumerate(seeds):
-                with np.load(parts / f"seed_{seed:07d}.npz") as z:
+            for i, (attrs, part) in enumerate(episodes):
+                with np.load(part) as z:
                     g = data.create_group(f"demo_{i}")
-                    g.attrs["seed"], g.attrs["num_samples"] = seed, len(z["actions"])
+                    for k, v in attrs.items():
+                        g.attrs[k] = v
+                    g.attrs["num_samples"] = len(z["actions"])
                     g.create_dataset("actions", data=z["actions"].astype(np.float32))
                     for k in OBS_KEYS:
                         arr = z[k].astype(np.uint8 if k == "robot0_eye_in_hand_image" else np.float32)
@@ -217,7 +220,8 @@ def collect(args) -> dict:
     chosen = kept(done)
     # attempts = every seed up to the last kept one (later seeds may have run in parallel; they do not count)
     attempts = sum(1 for s in done if s <= chosen[-1])
-    write_dataset(args.out, parts, chosen, attempts, env_args(args.task, args.tilt_deg))
+    episodes = [({"seed": s}, parts / f"seed_{s:07d}.npz") for s in chosen]
+    write_dataset(args.out, episodes, attempts, env_args(args.task, args.tilt_deg))
     shutil.rmtree(parts)
     summary = {"out": str(args.out), "demos": len(chosen), "attempts": attempts,
                "success_rate": len(chosen) / attempts}

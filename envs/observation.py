@@ -49,12 +49,20 @@ def farthest_point_sampling(points: np.ndarray, n: int) -> np.ndarray:
 def build_point_cloud(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, cam_to_world: np.ndarray,
                       workspace=WORKSPACE, n: int = N_POINTS) -> np.ndarray:
     """Head RGB-D -> (n, 6) float32 cloud in the world frame, cropped to ``workspace`` and FPS-sampled."""
-    pts = depth_to_points(depth_mm, K)
-    pts = pts @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
-    colour = rgb.reshape(-1, 3).astype(np.float32) / 255.0
+    return fuse_point_cloud([(rgb, depth_mm, K, cam_to_world)], workspace, n)
+
+
+def fuse_point_cloud(views, workspace=WORKSPACE, n: int = N_POINTS) -> np.ndarray:
+    """RGB-D views [(rgb (H, W, 3) uint8, depth (H, W) mm, K, cam_to_world (4, 4) of the OpenCV camera frame)]
+    -> (n, 6) float32 cloud in the world frame: the views' points together, cropped, FPS-sampled."""
     lo, hi = workspace
-    keep = np.all((pts >= lo) & (pts <= hi), axis=1)  # NaN compares False: invalid depth is dropped
-    pts, colour = pts[keep], colour[keep]
+    all_pts, all_colour = [], []
+    for rgb, depth_mm, K, cam_to_world in views:
+        pts = depth_to_points(depth_mm, K) @ cam_to_world[:3, :3].T + cam_to_world[:3, 3]
+        keep = np.all((pts >= lo) & (pts <= hi), axis=1)  # NaN compares False: invalid depth is dropped
+        all_pts.append(pts[keep])
+        all_colour.append(rgb.reshape(-1, 3)[keep].astype(np.float32) / 255.0)
+    pts, colour = np.concatenate(all_pts), np.concatenate(all_colour)
     if len(pts) == 0:
         raise ValueError("point cloud is empty after cropping to the workspace: check the camera pose and depth")
     sel = farthest_point_sampling(pts, n)

@@ -8,15 +8,16 @@
 #          from Debian's own bookworm-backports suite, unpacked into .venv/vulkan and selected at run time
 #          by e3flow/rendering.py. System libraries are not touched.
 #   2. .venv with torch (the CPU build when there is no NVIDIA GPU, never a multi-GB CUDA download)
-#   3. the project (editable) with its hardware extra, then the BRDF table cache (see e3flow/rendering.py)
+#   3. the project (editable) with its hardware and mimicgen extras, then the BRDF table cache (see
+#      e3flow/rendering.py)
 #
-# Environment knobs (all optional): E3FLOW_PYTHON (interpreter), E3FLOW_EXTRAS (default "hardware").
+# Environment knobs (all optional): E3FLOW_PYTHON (interpreter), E3FLOW_EXTRAS (default "hardware,mimicgen").
 set -euo pipefail
 
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$ROOT/.venv"
 TORCH_VERSION="2.13.0"
-EXTRAS="${E3FLOW_EXTRAS:-hardware}"
+EXTRAS="${E3FLOW_EXTRAS:-hardware,mimicgen}"
 log() { printf '[setup] %s\n' "$*"; }
 
 . /etc/os-release
@@ -54,6 +55,7 @@ if [ -z "$PY" ]; then
   [ -n "$PY" ] || { echo "[setup] need Python 3.11 or 3.12 with venv (set E3FLOW_PYTHON)" >&2; exit 1; }
 fi
 apt_install libusb-1.0-0  # pyrealsense2 (the real rig's cameras, extra [hardware]) links against it
+apt_install libegl1 libgl1-mesa-dri  # MuJoCo (extra [mimicgen]) renders offscreen through EGL on Mesa's llvmpipe
 
 # ---- 2. Vulkan driver ------------------------------------------------------------------------------------
 # The stock mesa-vulkan-drivers also brings every library the backported lavapipe links against.
