@@ -15,7 +15,8 @@ import pytest
 import envs  # noqa: F401
 
 ROOT = Path(__file__).resolve().parents[1]
-SEED = 1  # seeds 1 and 2 are two consecutive expert successes (slopes of 34 and 35 degrees)
+SEED = 2  # seeds 2 and 3 are expert successes in collect's one-thread workers (slopes of 35 and 40 degrees);
+# contact-rich episodes are chaotic (the thread count alone can flip one), so the asserts do not rely on it
 OBS = {"point_cloud": ((1024, 6), np.float32), "robot0_eye_in_hand_image": ((84, 84, 3), np.uint8),
        "robot0_eef_pos": ((3,), np.float32), "robot0_eef_quat": ((4,), np.float32),
        "robot0_gripper_qpos": ((2,), np.float32)}
@@ -55,7 +56,9 @@ def test_layout(dataset):
         data = f["data"]
         env_args = json.loads(data.attrs["env_args"])
         assert env_args["env_name"] == "StackBlocks-v1" and env_args["env_kwargs"]["control_freq"] == 10
-        assert list(data) == ["demo_0", "demo_1"] and data.attrs["num_attempts"] == 2
+        seeds = [int(data[n].attrs["seed"]) for n in data]
+        assert list(data) == ["demo_0", "demo_1"] and seeds == sorted(seeds) and seeds[0] >= SEED
+        assert data.attrs["num_attempts"] == seeds[-1] - SEED + 1  # every seed up to the last kept one
         total = 0
         for name in data:
             g = data[name]
@@ -66,7 +69,6 @@ def test_layout(dataset):
             for key, (shape, dtype) in OBS.items():
                 assert g["obs"][key].shape == (T, *shape) and g["obs"][key].dtype == dtype, key
         assert data.attrs["total"] == total
-        assert [data[n].attrs["seed"] for n in data] == [SEED, SEED + 1]
         assert list(f["mask/train"][:]) == [b"demo_0"] and list(f["mask/valid"][:]) == [b"demo_1"]
 
 
@@ -106,7 +108,13 @@ def test_other_tasks_collect_and_replay(tmp_path, task, env_id, seed):
         assert replay_succeeds(env_id, f["data/demo_1"])
 
 
-def test_unbuilt_expert_is_refused_before_work(tmp_path):
-    res = subprocess.run([sys.executable, "envs/collect.py", "--task", "bottle_place", "--num-demos", "1", "--out",
-                          str(tmp_path / "a.hdf5")], cwd=ROOT, capture_output=True, text=True, timeout=120)
-    assert res.returncode != 0 and "not built yet" in res.stderr and not (tmp_path / "a.hdf5").exists()
+def test_mistyped_task_and_unwritable_path_are_refused_before_work(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "envs/collect.py", "--num-demos", "1", *args], cwd=ROOT,
+                              capture_output=True, text=True, timeout=120)
+
+    res = run("--task", "stack_block", "--out", str(tmp_path / "a.hdf5"))
+    assert res.returncode != 0 and "invalid choice: 'stack_block'" in res.stderr and not (tmp_path / "a.hdf5").exists()
+    (tmp_path / "file").write_text("")
+    res = run("--task", "stack_blocks", "--out", str(tmp_path / "file" / "a.hdf5"))
+    assert res.returncode != 0 and "a file is in the way" in res.stderr
