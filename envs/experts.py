@@ -186,9 +186,10 @@ def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.nda
     """A reachable grasp pose and its approach direction (unit, pointing out of the surface).
 
     The fingers close on the faces along ``closing_hint``; the approach starts along the surface normal and
-    leans towards straight down when that is out of reach (the PIPER's J5 stops at +-70 deg, so near the table
-    a tool leaning more than about 30 deg from vertical is out of reach). A block whose closing faces are not
-    vertical slips out of a straight-down grasp, so the lean stays partial.
+    leans towards straight down when that is out of reach (the PIPER's J5 stops at +-70 deg: near the table a
+    tool leaning outwards more than about 30 deg from vertical is reachable only with J4 near +-90 deg, which
+    tilts the closing axis). A block whose closing faces are not vertical slips out of a straight-down grasp,
+    so the lean stays partial (more blends, down to straight down, rescued 1 of 14 steep seeds).
     Returns (T_grasp, approach).
     """
     n = np.asarray(out_of_surface, float)
