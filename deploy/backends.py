@@ -3,7 +3,7 @@
     backend.connect(); backend.enable()
     state = backend.state()                 # ArmState(t, q (6,) rad, finger (m, per finger))
     backend.command(q, finger)              # one 200 Hz tick's joint target (already checked by the safety layer)
-    backend.disable(); backend.close()      # only after parking
+    backend.disable(); backend.close()      # only after parking (else backend.emergency_stop(), motors on)
 
 Units on the wire (piper_sdk 0.6): joints in 0.001 deg, gripper opening (both fingers together) in 0.001 mm.
 """
@@ -68,6 +68,10 @@ class PiperSDKBackend:
         self.piper.JointCtrl(*to_mdeg(q))
         self.piper.GripperCtrl(round(2 * max(float(finger), 0.0) * 1e6), self.GRIPPER_EFFORT, 0x01, 0)
 
+    def emergency_stop(self) -> None:
+        """The firmware's quick stop (the arm halts where it is, motors on)."""
+        self.piper.EmergencyStop(0x01)
+
     def disable(self, timeout: float = 5.0) -> None:
         deadline = time.time() + timeout
         while self.piper.DisablePiper() and time.time() < deadline:
@@ -103,6 +107,9 @@ class TwinBackend:
         self.t += 1.0 / (self.ticks_per_step * self.env.unwrapped.control_freq)
         if self._ticks % self.ticks_per_step == 0:
             self.last_obs, _, _, _, self.last_info = self.env.step(np.r_[np.asarray(q, float), finger].astype(np.float32))
+
+    def emergency_stop(self) -> None:
+        self.stopped = True  # the twin has nothing to halt; recorded for tests
 
     def disable(self) -> None:
         pass

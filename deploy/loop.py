@@ -4,7 +4,8 @@
     unreachable chunk is reported and not executed) -> ruckig at 200 Hz -> safety layer -> backend
 
 Ends after ``max_steps`` policy steps, on success (twin), or on a SafetyError, an exception or Ctrl-C; in every
-case the arm is parked (smoothly, through the same safety layer) before its motors are disabled.
+case the arm is parked (smoothly, through the same safety layer) before its motors are disabled. If parking
+itself fails, the arm gets an emergency stop and the motors stay on (disabling them would let it drop).
 """
 
 from __future__ import annotations
@@ -148,9 +149,13 @@ class DeployLoop:
             try:
                 self.park()
                 result.parked = True
-            except Exception as e:  # noqa: BLE001 - report, and still disable
+            except Exception as e:  # noqa: BLE001 - reported; the motors stay on (see below)
                 result.stopped_by += f"; parking failed: {type(e).__name__}: {e}"
-            self.backend.disable()
+            if result.parked:
+                self.backend.disable()
+            else:  # disabling would drop the arm: quick-stop it where it is and leave the motors on
+                self.backend.emergency_stop()
+                result.stopped_by += "; motors left enabled after an emergency stop: park the arm by hand"
             self.backend.close()
         return result
 

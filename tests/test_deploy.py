@@ -135,6 +135,19 @@ def test_stale_feedback_stops_the_loop_and_it_still_parks(env):
     assert result.steps < 20
 
 
+def test_failed_parking_quick_stops_and_leaves_the_motors_on(env):
+    env.reset(seed=0)
+    T0 = env.unwrapped.tcp_matrix()
+    backend = TwinBackend(env)
+    disabled = []
+    backend.disable = lambda: disabled.append(True)
+    loop = twin_loop(env, ScriptedPolicy([matrix_to_action(T0, 0.035)]), backend)
+    loop.park_qpos = np.array([0.0, 1.6369, -1.1959, 0.0, 1.2171, 5.0])  # J6 beyond its limit: parking must fail
+    result = loop.run(max_steps=2)
+    assert not result.parked and "parking failed: SafetyError: joint6" in result.stopped_by
+    assert getattr(backend, "stopped", False) and not disabled and "motors left enabled" in result.stopped_by
+
+
 def tiny_checkpoint(path):
     from e3flow.config import E3FlowConfig
     from e3flow.model.network import NetworkConfig
