@@ -52,7 +52,7 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
 
     t0 = time.monotonic()
     run = out / "run"
-    # note: the time budget counts per call, so re-running a finished job trains for another budget
+    # the time budget is the run's total: re-running a finished job does not train again
     cfg = TrainConfig(task=task, data=str(data), out=str(run), preset=preset, epochs=10_000, batch_size=16,
                       warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes, max_steps=train_steps)
     trained = Trainer(cfg).train()

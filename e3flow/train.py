@@ -67,7 +67,7 @@ class TrainConfig:
     max_steps: int | None = None
     """Stop after this many optimizer steps (tests, smoke runs); None: run all epochs."""
     max_minutes: float | None = None
-    """Stop (with a checkpoint) after this much wall time in this process; None: no time limit."""
+    """Stop (with a checkpoint) once the run has trained this long in all, across resumes; None: no limit."""
 
     def __post_init__(self):
         if self.task not in TASK_ENVS:
@@ -142,6 +142,7 @@ class Trainer:
         self.scheduler = cosine_with_warmup(self.optimizer, cfg.warmup_steps, total)
         self.ema = EMA(self.policy, cfg.ema_decay)
         self.step, self.epoch, self.best = 0, 0, -1.0
+        self.train_seconds = 0.0  # wall time spent training, over every call (the max_minutes budget)
         self._resume()
 
     # ---- checkpoints -------------------------------------------------------------------------------------
@@ -155,6 +156,7 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.epoch, self.best = int(state["step"]), int(state["epoch"]), float(state["best"])
+        self.train_seconds = float(state.get("train_seconds", 0.0))
         _set_rng_state(state["rng"])
         print(f"resumed from {state_file} at epoch {self.epoch}, step {self.step}")
 
@@ -164,7 +166,8 @@ class Trainer:
         if name == "last":
             _atomic_torch_save({"model": self.policy.state_dict(), "ema": self.ema.model.state_dict(),
                                 "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                                "step": self.step, "epoch": self.epoch, "best": self.best, "rng": _rng_state()},
+                                "step": self.step, "epoch": self.epoch, "best": self.best, "rng": _rng_state(),
+                                "train_seconds": self.train_seconds},
                                folder / "training_state.pt")
 
     def log(self, record: dict) -> None:
@@ -191,7 +194,10 @@ class Trainer:
         import time
 
         cfg = self.cfg
-        t_start = time.monotonic()
+        t_start, seconds_before = time.monotonic(), self.train_seconds
+        if cfg.max_minutes is not None and seconds_before > 60 * cfg.max_minutes:
+            print(f"the run has trained {seconds_before / 60:.1f} min of its {cfg.max_minutes} min budget: done")
+            return {"epoch": self.epoch, "step": self.step, "best_success": self.best}
         loader_gen = torch.Generator().manual_seed(cfg.seed + self.epoch)
         bar = tqdm(total=cfg.epochs * self.steps_per_epoch, initial=self.step, desc="train", unit="step")
         done = False
@@ -216,7 +222,8 @@ class Trainer:
                 self.tensorboard.add_scalar("train/lr", self.scheduler.get_last_lr()[0], self.step)
                 bar.update(1)
                 bar.set_postfix(loss=f"{info['loss']:.4f}", epoch=self.epoch)
-                out_of_time = cfg.max_minutes is not None and time.monotonic() - t_start > 60 * cfg.max_minutes
+                self.train_seconds = seconds_before + time.monotonic() - t_start
+                out_of_time = cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes
                 if (cfg.max_steps is not None and self.step >= cfg.max_steps) or out_of_time:
                     done = True
                     break

@@ -108,3 +108,16 @@ def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     summary = json.loads((tmp_path / "run" / "eval" / "summary.json").read_text())
     assert summary["episodes"] == 1 and summary["episodes_detail"][0]["steps"] == 9
     assert summary["latency_ms_per_chunk"] > 0 and (tmp_path / "run" / "eval" / "episode_000.mp4").stat().st_size > 0
+
+
+def test_time_budget_is_the_runs_total_across_resumes(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = TrainConfig(data=str(data), out=str(tmp_path / "run"), batch_size=8, epochs=1000, fusion="none",
+                      augment=False, checkpoint_every=1, max_minutes=0.002)  # 0.12 s: a step or a few
+    first = Trainer(cfg)
+    first.train()
+    assert first.step >= 1 and first.train_seconds > 0.12
+    again = Trainer(cfg)  # resumes: the budget is spent, so it trains no further
+    again.train()
+    assert again.step == first.step and again.train_seconds == first.train_seconds
