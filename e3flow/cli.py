@@ -50,6 +50,7 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument("--checkpoint-every", type=int, default=10)
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
+    p.add_argument("--max-minutes", type=float, default=None, help="the run's total training time, across resumes")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -63,7 +64,8 @@ def _train(args: argparse.Namespace) -> int:
     cfg = TrainConfig(task=args.task, data=args.data, preset=args.preset, out=args.out, epochs=args.epochs,
                       batch_size=args.batch_size, n_demos=args.n_demos, method=args.method, fusion=args.fusion,
                       eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                      checkpoint_every=args.checkpoint_every, max_steps=args.max_steps, seed=args.seed)
+                      checkpoint_every=args.checkpoint_every, max_steps=args.max_steps,
+                      max_minutes=args.max_minutes, seed=args.seed)
     print(Trainer(cfg).train())
     return 0
 
