@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from deploy.backends import ArmState
-from deploy.ik import PiperIK
+from deploy.ik import PiperIK, action_to_matrix
 from deploy.safety import SafetyError, SafetyLayer
 from deploy.smoothing import TICK, Smoother
 from envs.piper import READY_QPOS
@@ -70,8 +70,8 @@ class DeployLoop:
                  n_obs_steps: int = 2, base_from_world=None, is_success=None, park_qpos=READY_QPOS):
         self.policy, self.backend, self.observe = policy, backend, observe
         self.clock = clock or WallClock()
-        self.safety = safety or SafetyLayer.for_piper()
         self.ik = PiperIK()
+        self.safety = safety or SafetyLayer.for_piper(ik=self.ik)
         self.n_obs_steps = n_obs_steps
         self.base_from_world = np.eye(4) if base_from_world is None else np.asarray(base_from_world, float)
         self.is_success = is_success or (lambda: False)
@@ -160,6 +160,4 @@ class DeployLoop:
         return result
 
     def _to_base(self, chunk: np.ndarray) -> np.ndarray:
-        from deploy.ik import action_to_matrix
-
         return self.base_from_world @ action_to_matrix(chunk).numpy()

@@ -42,10 +42,11 @@ class SafetyLayer:
         self.last_command_t: float | None = None
 
     @classmethod
-    def for_piper(cls, margin: float = 0.0, **overrides) -> "SafetyLayer":
+    def for_piper(cls, margin: float = 0.0, ik=None, **overrides) -> "SafetyLayer":
+        """Limits from the PIPER URDF; ``ik`` (a PiperIK) lends its chain for the tcp check."""
         from deploy.ik import PiperIK
 
-        ik = PiperIK()
+        ik = ik or PiperIK()
         lo, hi = ik.limits.numpy().T
         limits = SafetyLimits(tuple(lo + margin), tuple(hi - margin), **overrides)
         return cls(limits, lambda q: ik.forward(np.asarray(q, float)))

@@ -6,7 +6,7 @@ moves its joints towards the targets at the firmware's 3 rad/s cap, and reports 
 
     arm = SimulatedPiper("piper_dry_run", q0)    # then C_PiperInterface_V2 on the same virtual channel
     ...
-    arm.frames        # every decoded command frame, for tests: (can_id, dict)
+    arm.frames        # the latest decoded command frames, for tests: (can_id, dict)
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ import math
 import struct
 import threading
 import time
+from collections import deque
 
 import can
 import numpy as np
@@ -35,7 +36,7 @@ class SimulatedPiper:
         self.opening_target = self.opening
         self.enabled = np.zeros(6, bool)
         self.mode: dict | None = None
-        self.frames: list[tuple[int, dict]] = []
+        self.frames: deque[tuple[int, dict]] = deque(maxlen=10_000)  # the latest decoded commands (4 per tick)
         self.dt = 1.0 / rate_hz
         self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False)
         self._stop = threading.Event()

@@ -105,23 +105,15 @@ def absolute_action(env, delta: np.ndarray) -> np.ndarray:
 
 
 def to_robosuite_action(action10: np.ndarray) -> np.ndarray:
-    """10-D absolute action -> robosuite's absolute OSC input [position, axis-angle, gripper]."""
+    """10-D absolute action -> robosuite's absolute OSC input [position, axis-angle, gripper], converted with
+    robosuite's own transform utilities (the ones its controller decodes with)."""
+    import robosuite.utils.transform_utils as T
     import torch
 
     from deploy.ik import action_to_matrix
 
     R = action_to_matrix(torch.as_tensor(action10, dtype=torch.float64)).numpy()[:3, :3]
-    angle = math.acos(float(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-    if angle < 1e-8:
-        axis_angle = np.zeros(3)
-    elif math.pi - angle < 1e-6:  # half a turn: the axis from R + I
-        M = (R + np.eye(3)) / 2
-        axis = M[:, int(np.argmax(np.diag(M)))]
-        axis_angle = axis / np.linalg.norm(axis) * angle
-    else:
-        axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * math.sin(angle))
-        axis_angle = axis * angle
-    return np.concatenate([action10[:3], axis_angle, [action10[9]]])
+    return np.concatenate([action10[:3], T.quat2axisangle(T.mat2quat(R)), [action10[9]]])
 
 
 def convert_demo(env, model_file: str, states: np.ndarray, actions: np.ndarray, cameras) -> dict:
@@ -167,14 +159,13 @@ def convert(inp: Path, out: Path, cameras=("agentview",), n_demos: int | None = 
     parts = out.with_name(out.name + ".parts")
     parts.mkdir(exist_ok=True)
     env = make_env(env_args, absolute=False, cameras=cameras)
-    for name in tqdm(names, desc=f"convert {inp.name}", unit="demo"):
-        part = parts / f"{name}.npz"
-        if part.is_file():
-            continue  # done by an earlier, interrupted run
-        with h5py.File(inp) as f:
+    with h5py.File(inp) as f:
+        for name in tqdm(names, desc=f"convert {inp.name}", unit="demo"):
+            part = parts / f"{name}.npz"
+            if part.is_file():
+                continue  # done by an earlier, interrupted run
             g = f["data"][name]
-            arrays = convert_demo(env, g.attrs["model_file"], g["states"][:], g["actions"][:], cameras)
-        atomic_savez(part, **arrays)
+            atomic_savez(part, **convert_demo(env, g.attrs["model_file"], g["states"][:], g["actions"][:], cameras))
     env.close()
     meta = {**env_args, "converted_by": "e3flow mimicgen-convert", "cameras": list(cameras),
             "action": "10-D absolute OSC goal: position, rotation column 1, column 2, gripper (-1 open, 1 closed)"}

@@ -12,7 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
-from envs.tasks.common import actor_matrix
+from envs.tasks.common import actor_matrix, rot_z
 
 OPEN, CLOSED = 0.035, -0.005
 
@@ -36,18 +36,21 @@ def hold(T: np.ndarray, gripper: float, steps: int) -> Iterator[np.ndarray]:
         yield pose_action(T, gripper)
 
 
+def rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` about the unit vector ``axis`` (Rodrigues)."""
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
 def align_to(R: np.ndarray, up: np.ndarray) -> np.ndarray:
     """R turned by the smallest rotation that makes its axis nearest to ``up`` (either sign) equal to ``up``."""
     dots = R.T @ up
     k = int(np.argmax(np.abs(dots)))
     a = R[:, k] * np.sign(dots[k])
-    axis, c = np.cross(a, up), float(np.clip(a @ up, -1, 1))
+    axis = np.cross(a, up)
     if np.linalg.norm(axis) < 1e-9:
         return R
-    axis /= np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    angle = math.acos(c)
-    return (np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K) @ R
+    return rotation(axis / np.linalg.norm(axis), math.acos(float(np.clip(a @ up, -1, 1)))) @ R
 
 
 GRASP_BLENDS = [1.0, 0.85, 0.7, 0.55]  # approach = (1 - b) * table normal + b * surface normal, tried in order
@@ -193,15 +196,22 @@ def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.nda
     Returns (T_grasp, approach).
     """
     n = np.asarray(out_of_surface, float)
-    for blend in GRASP_BLENDS:
-        a = (1 - blend) * np.asarray(up, float) + blend * n
-        a /= np.linalg.norm(a)
-        T = frame(-a, closing_hint, position)
+    approaches = [(1 - b) * np.asarray(up, float) + b * n for b in GRASP_BLENDS]
+    approaches = [a / np.linalg.norm(a) for a in approaches]
+    # none reachable: let the episode fail visibly, the IK reports how far off it is
+    return first_reachable(env, approaches, closing_hint, position) or (frame(-n, closing_hint, position), n)
+
+
+def first_reachable(env, approaches, closing, position):
+    """(T_grasp, approach) for the first unit approach direction whose grasp and pre-grasp poses the IK
+    reaches, or None."""
+    for a in approaches:
+        T = frame(-a, closing, position)
         pre = T.copy()
         pre[:3, 3] += PRE_GRASP * a
         if reachable(env, T) and reachable(env, pre):
             return T, a
-    return frame(-n, closing_hint, position), n  # let the episode fail visibly: the IK reports how far it is off
+    return None
 
 
 def stack_blocks_expert(env) -> Iterator[np.ndarray]:
@@ -261,20 +271,12 @@ def upright_grasp(env, position, closing, up) -> tuple[np.ndarray, np.ndarray]:
     radial = position - base[:3, 3]
     radial = radial - (radial @ up) * up - (radial @ closing) * closing
     radial /= np.linalg.norm(radial)
-    for lean in np.radians(LEANS_DEG):
-        a = math.cos(lean) * up - math.sin(lean) * radial
-        T = frame(-a, closing, position)
-        pre = T.copy()
-        pre[:3, 3] += PRE_GRASP * a
-        if reachable(env, T) and reachable(env, pre):
-            return T, a
-    return frame(-up, closing, position), up
+    approaches = [math.cos(lean) * up - math.sin(lean) * radial for lean in np.radians(LEANS_DEG)]
+    return first_reachable(env, approaches, closing, position) or (frame(-up, closing, position), up)
 
 
 def nearest_quarter_turn(R_slot: np.ndarray, up: np.ndarray):
     """orient() for pick_and_place: the quarter turn of the slot's axes nearest to the block's own about up."""
-    from envs.tasks.common import rot_z
-
     def orient(R: np.ndarray, in_hand: np.ndarray) -> np.ndarray:
         options = [R_slot @ rot_z(k * math.pi / 2) for k in range(4)]
         return max(options, key=lambda Rk: np.trace(Rk.T @ R))
@@ -303,8 +305,7 @@ def assembly_expert(env) -> Iterator[np.ndarray]:
 
 def about_up(T: np.ndarray, up: np.ndarray, angle: float, pivot: np.ndarray) -> np.ndarray:
     """T turned by ``angle`` about the vertical line through ``pivot``."""
-    K = np.array([[0, -up[2], up[1]], [up[2], 0, -up[0]], [-up[1], up[0], 0]])
-    R = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+    R = rotation(up, angle)
     out = T.copy()
     out[:3, :3] = R @ T[:3, :3]
     out[:3, 3] = pivot + R @ (T[:3, 3] - pivot)
@@ -371,7 +372,7 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
         R0 = tilt[:3, :3]
         for yaw in np.radians(np.r_[0:360:15]):
             T = np.eye(4)
-            T[:3, :3], T[:3, 3] = about_up(np.eye(4), up, yaw, np.zeros(3))[:3, :3] @ R0, target
+            T[:3, :3], T[:3, 3] = rotation(up, yaw) @ R0, target
             T_tool = T @ np.linalg.inv(in_hand)
             above = T_tool.copy()
             above[:3, 3] += 0.03 * up

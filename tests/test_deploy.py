@@ -87,12 +87,7 @@ def test_loop_moves_the_twin_along_the_chunks_and_parks(env):
         T[1, 3] += 0.03 * s
         poses.append(matrix_to_action(T, 0.035 - 0.02 * s))
     loop = twin_loop(env, ScriptedPolicy(poses + [poses[-1]] * 8))
-    loop.park_qpos = None  # look at where the chunks left the arm, before parking
-    traj = []
-    backend = loop.backend
-    command = backend.command
-    backend.command = lambda q, f: (traj.append(env.unwrapped.tcp_matrix()[:3, 3].copy()), command(q, f))
-    loop.park = lambda: None
+    loop.park = lambda: None  # look at where the chunks left the arm, before parking
     result = loop.run(max_steps=24)
     assert result.stopped_by == "" and result.steps == 24 and not result.refused_chunks
     np.testing.assert_allclose(env.unwrapped.tcp_matrix()[:3, 3], poses[-1][:3], atol=3e-3)
