@@ -16,7 +16,8 @@ import h5py
 import numpy as np
 import torch
 
-OBS_KEYS = ("point_cloud", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+from e3flow.policy import OBS_KEYS
+
 
 
 def _rot_z(angle: float) -> np.ndarray:

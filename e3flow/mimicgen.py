@@ -118,7 +118,7 @@ def to_robosuite_action(action10: np.ndarray) -> np.ndarray:
 
 def convert_demo(env, model_file: str, states: np.ndarray, actions: np.ndarray, cameras) -> dict:
     """One demo -> arrays of the training layout."""
-    from envs.collect import OBS_KEYS
+    from e3flow.policy import OBS_KEYS
 
     frames = {k: [] for k in OBS_KEYS}
     absolute = []

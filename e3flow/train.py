@@ -28,6 +28,7 @@ from e3flow.config import E3FlowConfig
 from e3flow.dataset import DemoDataset
 from e3flow.policy import E3FlowPolicy
 
+#: task name (CLI, job, envs/collect.py) -> registered ManiSkill env id of the paper's four real-world tasks
 TASK_ENVS = {"storing_toys": "StoringToys-v1", "bottle_place": "BottlePlace-v1", "stack_blocks": "StackBlocks-v1",
              "assembly": "Assembly-v1"}
 

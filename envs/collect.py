@@ -27,14 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-#: CLI task name -> registered ManiSkill env id (the paper's four real-world tasks).
-TASKS = {
-    "storing_toys": "StoringToys-v1",
-    "bottle_place": "BottlePlace-v1",
-    "stack_blocks": "StackBlocks-v1",
-    "assembly": "Assembly-v1",
-}
-OBS_KEYS = ("point_cloud", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+from e3flow.policy import OBS_KEYS  # the policy's observation keys are the file's obs datasets
+from e3flow.train import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id
+
 FORMAT_VERSION = 1
 MAX_ATTEMPTS_PER_DEMO = 20
 

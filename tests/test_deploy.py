@@ -144,14 +144,10 @@ def test_failed_parking_quick_stops_and_leaves_the_motors_on(env):
 
 
 def tiny_checkpoint(path):
-    from e3flow.config import E3FlowConfig
-    from e3flow.model.network import NetworkConfig
-    from e3flow.policy import E3FlowPolicy
+    from test_policy import tiny_policy
 
-    net = NetworkConfig(encoder_channels=(4, 8, 8, 8, 8), encoder_points=(48, 24, 12, 8, 4), visual_dim=8, knn_k=6,
-                        radial_basis=8, image_width=4, image_dim=8, unet_down_dims=(8, 12, 16), time_dim=8)
     torch.manual_seed(0)
-    E3FlowPolicy(E3FlowConfig(network=net, num_inference_steps=2)).save_pretrained(path)
+    tiny_policy(num_inference_steps=2).save_pretrained(path)
 
 
 @pytest.mark.parametrize("mode", [["--sim", "StackBlocks-v1"], ["--dry-run"]])

@@ -75,18 +75,15 @@ def test_absolute_actions_replay_to_the_recorded_poses(files):
 
 
 def test_runner_completes_a_short_episode(files):
-    from e3flow.config import E3FlowConfig
+    from test_policy import tiny_policy
+
     from e3flow.mimicgen import evaluate_robosuite
-    from e3flow.model.network import NetworkConfig
-    from e3flow.policy import E3FlowPolicy
 
     _, out = files
     with h5py.File(out) as f:
         env_args = json.loads(f["data"].attrs["env_args"])
-    net = NetworkConfig(encoder_channels=(4, 8, 8, 8, 8), encoder_points=(48, 24, 12, 8, 4), visual_dim=8, knn_k=6,
-                        radial_basis=8, image_width=4, image_dim=8, unet_down_dims=(8, 12, 16), time_dim=8)
     torch.manual_seed(0)
-    policy = E3FlowPolicy(E3FlowConfig(network=net, num_inference_steps=2)).eval()
+    policy = tiny_policy(num_inference_steps=2).eval()
     summary = evaluate_robosuite(policy, env_args, episodes=1, max_steps=4)
     assert summary["episodes"] == 1 and summary["episodes_detail"][0]["steps"] == 4
     assert summary["success_rate"] == 0.0
