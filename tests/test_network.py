@@ -16,7 +16,8 @@ from e3flow.model.irreps import (
     EquivariantLayerNorm,
     GateActivation,
     edge_frame_rotation,
-    wigner_blocks,
+    m_major_order,
+    wigner_matrix,
 )
 from e3flow.model.network import E3FlowNetwork, NetworkConfig
 from e3flow.model.point_encoder import PointCloudEncoder, SO2Linear, farthest_point_sampling, knn
@@ -63,11 +64,11 @@ def assert_equivariant(f, x, n_rot=3):
         assert err < TOL, err
 
 
-def test_basis_is_e3nns_and_wigner_blocks_match():
+def test_basis_is_e3nns_and_wigner_matrix_matches():
     R = o3.rand_matrix(10)
     assert torch.allclose(o3.Irrep("1o").D_from_matrix(R), R)  # l=1 is (x, y, z): D_1 = R
-    d1, d2 = wigner_blocks(R, 2)
-    assert rel_err(d2, o3.Irrep("2e").D_from_matrix(R)) < TOL
+    assert rel_err(wigner_matrix(R, 2), D(R)) < TOL
+    assert rel_err(wigner_matrix(R, 1), o3.Irreps("0e + 1o").D_from_matrix(R)) < TOL
     vec = torch.randn(100, 3)
     Re = edge_frame_rotation(vec)
     assert torch.allclose(Re @ torch.tensor([0.0, 1.0, 0.0]), vec / vec.norm(dim=-1, keepdim=True))
@@ -86,12 +87,14 @@ def test_node_layers_equivariant(make):
 
 def test_so2_linear_commutes_with_rolls_about_the_edge_and_mixes_orders():
     lin = randomise(SO2Linear(LMAX, 4, 6))
+    order = m_major_order(LMAX)  # SO2Linear works in order-major layout
+    assert sorted(order) == list(range(9))
     x = torch.randn(8, 9, 4)
     for phi in torch.rand(3) * 6.28:
-        roll = o3.matrix_y(phi)
-        assert rel_err(lin(D(roll) @ x), D(roll) @ lin(x)) < TOL
+        roll = D(o3.matrix_y(phi))[order][:, order]
+        assert rel_err(lin(roll @ x), roll @ lin(x)) < TOL
     # ... but it is not equivariant to general rotations (it is an edge-frame map, not a trivial one)
-    Dg = D(o3.rand_matrix())
+    Dg = D(o3.rand_matrix())[order][:, order]
     assert rel_err(lin(Dg @ x), Dg @ lin(x)) > 1e-3
 
 

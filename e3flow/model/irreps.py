@@ -58,26 +58,54 @@ def _symmetric_traceless_basis(dtype, device) -> torch.Tensor:
     return _CG_CACHE[key]
 
 
-def wigner_blocks(R: torch.Tensor, lmax: int) -> list[torch.Tensor]:
-    """Wigner-D blocks [D_1, ..., D_lmax] of rotations R (..., 3, 3), without matrix exponentials.
+def _wigner_map(lmax: int, dtype, device) -> torch.Tensor:
+    """Constant (1 + 9 + 81, n*n) matrix taking [1, R, R x R] (flattened) to the block-diagonal Wigner-D."""
+    key = ("map", lmax, dtype, device)
+    if key not in _CG_CACHE:
+        n = num_coefficients(lmax)
+        m = torch.zeros(1 + 9 + 81, n, n, dtype=torch.float64)
+        m[0, 0, 0] = 1.0
+        if lmax >= 1:
+            m[1:10, 1:4, 1:4] = torch.eye(9, dtype=torch.float64).reshape(9, 3, 3)  # D_1 = R
+        if lmax >= 2:
+            # D_2[i, j] = sum Q[a, c, i] R[a, b] R[c, d] Q[b, d, j], Q the 1 x 1 -> 2 Clebsch-Gordan isometry
+            q = _symmetric_traceless_basis(torch.float64, "cpu").reshape(3, 3, 5)
+            m[10:, 4:9, 4:9] = torch.einsum("aci,bdj->abcdij", q, q).reshape(81, 5, 5)
+        _CG_CACHE[key] = m.reshape(91, n * n).to(dtype=dtype, device=device)
+    return _CG_CACHE[key]
 
-    D_1 = R in e3nn's basis; D_2 = Q^T (R x R) Q with Q the Clebsch-Gordan isometry. Exactly e3nn's matrices.
+
+def wigner_matrix(R: torch.Tensor, lmax: int) -> torch.Tensor:
+    """Block-diagonal Wigner-D (..., n, n), n = (lmax+1)^2, of rotations R (..., 3, 3): exactly e3nn's matrices.
+
+    Closed form, no matrix exponentials: D_1 = R in e3nn's basis and D_2 = Q^T (R x R) Q with Q the
+    Clebsch-Gordan isometry, both read off [1, R, R x R] by one small matmul. A full matrix (zeros included)
+    makes every rotation of features a single batched matmul, 2.5-4x faster on CPU than one per degree.
     """
     if lmax > 2:
-        raise NotImplementedError("closed-form Wigner blocks are implemented up to lmax = 2")
-    blocks = [R]
-    if lmax >= 2:
-        q = _symmetric_traceless_basis(R.dtype, R.device).reshape(3, 3, 5)
-        blocks.append(torch.einsum("aci,...ab,...cd,bdj->...ij", q, R, R, q))
-    return blocks
+        raise NotImplementedError("closed-form Wigner matrices are implemented up to lmax = 2")
+    lead = R.shape[:-2]
+    flat = R.flatten(-2)
+    feats = torch.cat([R.new_ones(*lead, 1), flat, (flat.unsqueeze(-1) * flat.unsqueeze(-2)).flatten(-2)], dim=-1)
+    n = num_coefficients(lmax)
+    return (feats @ _wigner_map(lmax, R.dtype, R.device)).unflatten(-1, (n, n))
 
 
-def rotate(x: torch.Tensor, blocks: list[torch.Tensor], inverse: bool = False) -> torch.Tensor:
-    """Apply D (or D^T) per degree to x (..., (lmax+1)^2, C); ``blocks`` from :func:`wigner_blocks`."""
-    out = [x[..., :1, :]]
-    for l, D in enumerate(blocks, start=1):
-        out.append((D.transpose(-1, -2) if inverse else D) @ x[..., degree_slice(l), :])
-    return torch.cat(out, dim=-2)
+def m_major_order(lmax: int) -> list[int]:
+    """Coefficient indices in order-major layout [m=0 (l=0..lmax) | m=-1, m=+1 (l>=1) | m=-2, m=+2 (l>=2) | ...].
+
+    In an edge frame (edge along +y) the components of order +-m only mix with each other under rolls about the
+    edge; grouping them makes each SO(2) block a contiguous slice.
+    """
+    order = [l * l + l for l in range(lmax + 1)]
+    for m in range(1, lmax + 1):
+        order += [l * l + l - m for l in range(m, lmax + 1)] + [l * l + l + m for l in range(m, lmax + 1)]
+    return order
+
+
+def degree_of_coefficients(order: list[int]) -> list[int]:
+    """Degree l of each coefficient index in ``order``."""
+    return [int(math.isqrt(i)) for i in order]
 
 
 class DegreeLinear(nn.Module):

@@ -18,10 +18,11 @@ from e3flow.model.irreps import (
     DegreeLinear,
     EquivariantFFN,
     EquivariantLayerNorm,
+    degree_of_coefficients,
     edge_frame_rotation,
-    rotate,
-    wigner_blocks,
+    m_major_order,
     num_coefficients,
+    wigner_matrix,
 )
 
 
@@ -60,18 +61,19 @@ def knn(query: torch.Tensor, pos: torch.Tensor, k: int, exclude_self: torch.Tens
 
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, *F) at idx (B, *I) -> (B, *I, *F)."""
-    B = x.shape[0]
-    flat = idx.reshape(B, -1)
-    out = x[torch.arange(B, device=x.device).unsqueeze(-1), flat]
-    return out.reshape(*idx.shape, *x.shape[2:])
+    B, N = x.shape[:2]
+    # index_select: its backward is an index_add, much faster on CPU than advanced indexing's index_put
+    flat = (idx.reshape(B, -1) + N * torch.arange(B, device=x.device).unsqueeze(-1)).reshape(-1)
+    return x.flatten(0, 1).index_select(0, flat).reshape(*idx.shape, *x.shape[2:])
 
 
 class SO2Linear(nn.Module):
     """Linear map in the edge frame that commutes with rotations about the edge (+y) axis (eSCN).
 
-    For each order m, the components m and -m of every degree l >= m form a 2D vector that an edge roll by phi
-    rotates by m*phi. The commuting maps are [[A, B], [-B, A]] on (x_{-m}, x_m), mixing channels and degrees;
-    the m = 0 components are invariants and get a general linear map with bias.
+    Input and output are in order-major layout (:func:`m_major_order`). For each order m, the components -m and
+    +m of every degree l >= m form 2D vectors that an edge roll by phi rotates by m*phi. The commuting maps are
+    [[A, -B], [B, A]] on (x_{-m}, x_m), mixing channels and degrees: one matmul per order; the m = 0 components
+    are invariants and get a general linear map with bias.
     """
 
     def __init__(self, lmax: int, c_in: int, c_out: int):
@@ -83,22 +85,17 @@ class SO2Linear(nn.Module):
         for m in range(1, lmax + 1):
             nl = lmax + 1 - m  # degrees that have order m
             self.weights.append(nn.Parameter(torch.randn(nl * c_in, 2 * nl * c_out) / math.sqrt(2 * nl * c_in)))
-        # coefficient index of (l, m) in the l-major layout is l*l + l + m
-        self._idx = {m: [l * l + l + m for l in range(abs(m), lmax + 1)] for m in range(-lmax, lmax + 1)}
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (..., (lmax+1)^2, C_in) in the edge frame -> (..., (lmax+1)^2, C_out)."""
-        lead = x.shape[:-2]
-        out = x.new_zeros(*lead, num_coefficients(self.lmax), self.c_out)
-        out[..., self._idx[0], :] = self.linear0(x[..., self._idx[0], :].flatten(-2)).unflatten(-1, (-1, self.c_out))
-        for m, w in zip(range(1, self.lmax + 1), self.weights):
-            neg = x[..., self._idx[-m], :].flatten(-2)
-            pos = x[..., self._idx[m], :].flatten(-2)
-            a_neg, b_neg = (neg @ w).chunk(2, dim=-1)
-            a_pos, b_pos = (pos @ w).chunk(2, dim=-1)
-            out[..., self._idx[-m], :] = (a_neg + b_pos).unflatten(-1, (-1, self.c_out))
-            out[..., self._idx[m], :] = (a_pos - b_neg).unflatten(-1, (-1, self.c_out))
-        return out
+        """x: (..., (lmax+1)^2, C_in) in the edge frame, order-major -> (..., (lmax+1)^2, C_out), order-major."""
+        # split, not slices: its backward is one cat instead of a zero-filled full tensor per slice
+        blocks = x.split([self.lmax + 1] + [2 * (self.lmax + 1 - m) for m in range(1, self.lmax + 1)], dim=-2)
+        out = [self.linear0(blocks[0].flatten(-2))]
+        for block, w in zip(blocks[1:], self.weights):
+            a, b = w.chunk(2, dim=-1)
+            pair = torch.cat([torch.cat([a, -b], dim=-1), torch.cat([b, a], dim=-1)], dim=0)
+            out.append(block.flatten(-2) @ pair)
+        return torch.cat(out, dim=-1).unflatten(-1, (-1, self.c_out))
 
 
 class GaussianBasis(nn.Module):
@@ -126,9 +123,12 @@ class EdgeAttention(nn.Module):
         self.radial = nn.Sequential(GaussianBasis(radial_basis, cutoff), nn.Linear(radial_basis, 64), nn.SiLU(),
                                     nn.Linear(64, c_cat))
         self.so2 = SO2Linear(lmax, c_cat, hidden)
-        # from the invariant m = 0 part: attention logits per head, and a gate per channel and degree
-        self.scalars = nn.Linear((lmax + 1) * hidden, heads + (lmax + 1) * hidden)
+        # from the invariant m = 0 part: attention logits per head, and a gate per channel and degree l >= 1
+        self.scalars = nn.Linear((lmax + 1) * hidden, heads + lmax * hidden)
         self.c_dst = c_dst
+        order = m_major_order(lmax)
+        self.register_buffer("order", torch.tensor(order), persistent=False)
+        self.register_buffer("degree", torch.tensor(degree_of_coefficients(order)), persistent=False)
 
     def forward(self, x_src: torch.Tensor, x_dst: torch.Tensor | None, vec: torch.Tensor) -> torch.Tensor:
         """x_src (B, M, k, n, C_src) gathered per edge, x_dst (B, M, n, C_dst) or None, vec (B, M, k, 3) = src - dst.
@@ -139,24 +139,25 @@ class EdgeAttention(nn.Module):
         length = vec.norm(dim=-1)
         valid = length > 1e-9  # coincident points have no direction; such edges carry no message
         safe_vec = torch.where(valid.unsqueeze(-1), vec, torch.ones_like(vec))
-        D = wigner_blocks(edge_frame_rotation(safe_vec), self.lmax)  # takes +y onto the edge
-        feats = [x_src]
-        if self.c_dst:
-            feats.append(x_dst.unsqueeze(2).expand(B, M, k, n, x_dst.shape[-1]))
-        h = torch.cat(feats, dim=-1)
-        h = rotate(h, D, inverse=True)  # into the edge frame
-        h = h * self.radial(length).unsqueeze(-2)
-        h = self.so2(h)
-        s = self.scalars(h[..., [l * l + l for l in range(self.lmax + 1)], :].flatten(-2))
-        logits, gates = s[..., : self.heads], s[..., self.heads :].unflatten(-1, (self.lmax + 1, self.hidden))
-        parts = [nn.functional.silu(h[..., :1, :])]
-        for l in range(1, self.lmax + 1):
-            parts.append(h[..., l * l : (l + 1) * (l + 1), :] * torch.sigmoid(gates[..., l, :]).unsqueeze(-2))
-        h = rotate(torch.cat(parts, dim=-2), D)  # back to the world frame
+        # world -> edge frame (edge along +y), rows in order-major layout: (B, M, k, n, n)
+        to_edge = wigner_matrix(edge_frame_rotation(safe_vec), self.lmax).transpose(-1, -2).index_select(-2, self.order)
+        h = to_edge @ x_src
+        if self.c_dst:  # the destination's features seen from each of its k edges, without copying them k times
+            h_dst = (to_edge.reshape(B, M, k * n, n) @ x_dst).unflatten(2, (k, n))
+            h = torch.cat([h, h_dst], dim=-1)
+        h = self.so2(h * self.radial(length).unsqueeze(-2))
+        h0 = h.split([self.lmax + 1, n - self.lmax - 1], dim=-2)[0]  # the invariant m = 0 components
+        logits, gates = self.scalars(h0.flatten(-2)).split([self.heads, self.lmax * self.hidden], dim=-1)
         logits = logits.masked_fill(~valid.unsqueeze(-1), -1e9)
         attn = torch.softmax(logits, dim=2) * valid.unsqueeze(-1)  # (B, M, k, heads)
-        h = h.unflatten(-1, (self.heads, self.hidden // self.heads)) * attn[..., None, :, None]
-        return h.sum(2).flatten(-2)
+        # SiLU on l = 0 is h0 * sigmoid(h0); l >= 1 blocks are scaled by invariant sigmoid gates. The attention
+        # weights go into the (lmax+1)-row gates, which are then spread over the n coefficients.
+        gate = torch.sigmoid(torch.cat([h0[..., :1, :], gates.unflatten(-1, (self.lmax, self.hidden))], dim=-2))
+        gate = (gate.unflatten(-1, (self.heads, -1)) * attn[..., None, :, None]).flatten(-2)
+        h = h * gate.index_select(-2, self.degree)
+        # back to the world frame and summed over the k edges in one matmul: (n, k*n) @ (k*n, hidden)
+        from_edge = to_edge.permute(0, 1, 4, 2, 3).reshape(B, M, n, k * n)
+        return from_edge @ h.reshape(B, M, k * n, self.hidden)
 
 
 class GraphAttentionLevel(nn.Module):
