@@ -125,15 +125,36 @@ class DegreeLinear(nn.Module):
         return torch.cat(out, dim=-2)
 
 
+def _order_maps(lmax: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """For the l >= 1 coefficients: indicator (lmax, n-1) of their degree, and their degree - 1 as indices."""
+    key = ("orders", lmax, dtype, device)
+    if key not in _CG_CACHE:
+        degree = torch.tensor([l for l in range(1, lmax + 1) for _ in range(2 * l + 1)], device=device)
+        indicator = (degree == torch.arange(1, lmax + 1, device=device).unsqueeze(-1)).to(dtype)
+        _CG_CACHE[key] = (indicator, degree - 1)
+    return _CG_CACHE[key]
+
+
+def sum_orders(x_hi: torch.Tensor, lmax: int) -> torch.Tensor:
+    """Sum over m within each degree of the l >= 1 coefficients: (..., n-1, C) -> (..., lmax, C).
+
+    One matmul with a 0/1 matrix instead of a loop over degrees: these layers are bound by per-op overhead.
+    """
+    return _order_maps(lmax, x_hi.dtype, x_hi.device)[0] @ x_hi
+
+
+def spread_orders(s: torch.Tensor, lmax: int) -> torch.Tensor:
+    """Per-degree values (..., lmax, C) -> the same value on every m of its degree, (..., n-1, C)."""
+    return s.index_select(-2, _order_maps(lmax, s.dtype, s.device)[1])
+
+
 def degree_norms(x: torch.Tensor, lmax: int, eps: float = 1e-12) -> torch.Tensor:
     """Invariants of x (..., (lmax+1)^2, C): [x_0, |x_1|, ..., |x_lmax|] -> (..., (lmax+1) * C).
 
     A smooth norm sqrt(|x|^2 + eps) keeps gradients finite at zero.
     """
-    inv = [x[..., 0, :]]
-    for l in range(1, lmax + 1):
-        inv.append(torch.sqrt(x[..., degree_slice(l), :].pow(2).sum(-2) + eps))
-    return torch.cat(inv, dim=-1)
+    x0, hi = x.split([1, x.shape[-2] - 1], dim=-2)
+    return torch.cat([x0, torch.sqrt(sum_orders(hi * hi, lmax) + eps)], dim=-2).flatten(-2)
 
 
 class GateActivation(nn.Module):
@@ -151,11 +172,10 @@ class GateActivation(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (..., (lmax+1)^2, C) -> same shape."""
-        s = self.mix(degree_norms(x, self.lmax)).unflatten(-1, (self.lmax + 1, self.channels))
-        out = [nn.functional.silu(s[..., 0, :]).unsqueeze(-2)]
-        for l in range(1, self.lmax + 1):
-            out.append(x[..., degree_slice(l), :] * torch.sigmoid(s[..., l, :]).unsqueeze(-2))
-        return torch.cat(out, dim=-2)
+        s0, s_hi = self.mix(degree_norms(x, self.lmax)).unflatten(-1, (self.lmax + 1, self.channels)).split(
+            [1, self.lmax], dim=-2)
+        hi = x.split([1, x.shape[-2] - 1], dim=-2)[1]
+        return torch.cat([nn.functional.silu(s0), hi * spread_orders(torch.sigmoid(s_hi), self.lmax)], dim=-2)
 
 
 class EquivariantLayerNorm(nn.Module):
@@ -169,16 +189,15 @@ class EquivariantLayerNorm(nn.Module):
         self.lmax, self.eps = lmax, eps
         self.scale = nn.Parameter(torch.ones(lmax + 1, channels))
         self.bias = nn.Parameter(torch.zeros(channels))
+        self.register_buffer("orders", torch.tensor([2.0 * l + 1 for l in range(1, lmax + 1)]).unsqueeze(-1),
+                             persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x0 = x[..., 0, :]
-        x0 = (x0 - x0.mean(-1, keepdim=True)) / torch.sqrt(x0.var(-1, unbiased=False, keepdim=True) + self.eps)
-        out = [(x0 * self.scale[0] + self.bias).unsqueeze(-2)]
-        for l in range(1, self.lmax + 1):
-            xl = x[..., degree_slice(l), :]
-            rms = torch.sqrt(xl.pow(2).mean(dim=(-2, -1), keepdim=True) + self.eps)
-            out.append(xl / rms * self.scale[l])
-        return torch.cat(out, dim=-2)
+        x0, hi = x.split([1, x.shape[-2] - 1], dim=-2)
+        x0 = nn.functional.layer_norm(x0, x0.shape[-1:], self.scale[0], self.bias, self.eps)
+        mean_sq = sum_orders(hi * hi, self.lmax).mean(-1, keepdim=True) / self.orders.to(x.dtype)  # (..., lmax, 1)
+        factor = self.scale[1:] * torch.rsqrt(mean_sq + self.eps)
+        return torch.cat([x0, hi * spread_orders(factor, self.lmax)], dim=-2)
 
 
 class EquivariantFFN(nn.Module):

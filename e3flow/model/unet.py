@@ -12,7 +12,14 @@ import math
 import torch
 from torch import nn
 
-from e3flow.model.irreps import DegreeLinear, EquivariantLayerNorm, GateActivation, degree_slice
+from e3flow.model.irreps import (
+    DegreeLinear,
+    EquivariantLayerNorm,
+    GateActivation,
+    degree_slice,
+    spread_orders,
+    sum_orders,
+)
 
 
 class DegreeConv1d(nn.Module):
@@ -62,14 +69,11 @@ class EFiLM(nn.Module):
         """h (B, T, n, C), modulation (B, n, 2C) from :meth:`modulation`, time (B, time_dim) -> (B, T, n, C)."""
         gamma, beta = modulation.unsqueeze(1).chunk(2, dim=-1)
         g0, b0 = (modulation[:, :1] + self.time_linear(time).unsqueeze(1)).unsqueeze(1).chunk(2, dim=-1)
-        out = [g0 * h[:, :, :1] + b0]
-        for l in range(1, self.lmax + 1):
-            s = degree_slice(l)
-            hl = h[:, :, s]
-            dot = (gamma[:, :, s] * hl).sum(2, keepdim=True)
-            norm = torch.sqrt(hl.pow(2).sum(2, keepdim=True) + self.eps)
-            out.append(dot * hl / norm + beta[:, :, s])
-        return torch.cat(out, dim=2)
+        n_hi = h.shape[2] - 1
+        h0, h_hi = h.split([1, n_hi], dim=2)
+        dot = sum_orders(gamma[:, :, 1:] * h_hi, self.lmax)
+        norm = torch.sqrt(sum_orders(h_hi * h_hi, self.lmax) + self.eps)
+        return torch.cat([g0 * h0 + b0, spread_orders(dot / norm, self.lmax) * h_hi + beta[:, :, 1:]], dim=2)
 
 
 class ConvBlock(nn.Module):
