@@ -83,14 +83,15 @@ class PiperSDKBackend:
 
 
 class TwinBackend:
-    """The ManiSkill twin (``action_mode="joint"``) as an arm: 200 Hz targets are collected and every 20th one
-    steps the 10 Hz env, so time is the simulation's own."""
+    """The ManiSkill twin (``action_mode="joint"``) as an arm: the 200 Hz targets of each 10 Hz step are collected
+    and handed to the env, whose physics follows them (``PiperTwinEnv.follow_ticks``); time is the simulation's."""
 
     def __init__(self, env, ticks_per_step: int = 20):
         if env.unwrapped.action_mode != "joint":
             raise ValueError("TwinBackend needs the env made with action_mode='joint'")
         self.env, self.ticks_per_step = env, ticks_per_step
-        self.t, self._ticks, self.last_obs, self.last_info = 0.0, 0, None, None
+        self.t, self.last_obs, self.last_info = 0.0, None, None
+        self._ticks: list[np.ndarray] = []
 
     def connect(self) -> None:
         pass
@@ -103,9 +104,11 @@ class TwinBackend:
         return ArmState(self.t, qpos[:6], float(qpos[6]))
 
     def command(self, q, finger: float) -> None:
-        self._ticks += 1
+        self._ticks.append(np.asarray(q, float))
         self.t += 1.0 / (self.ticks_per_step * self.env.unwrapped.control_freq)
-        if self._ticks % self.ticks_per_step == 0:
+        if len(self._ticks) == self.ticks_per_step:
+            self.env.unwrapped.follow_ticks(self._ticks)
+            self._ticks = []
             self.last_obs, _, _, _, self.last_info = self.env.step(np.r_[np.asarray(q, float), finger].astype(np.float32))
 
     def emergency_stop(self) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from ruckig import InputParameter, OutputParameter, Result, Ruckig
+from ruckig import InputParameter, OutputParameter, Result, Ruckig, RuckigError
 
 TICK = 1 / 200
 
@@ -53,12 +53,25 @@ class Smoother:
 
     def tick(self, target: np.ndarray, target_velocity: np.ndarray | None = None) -> np.ndarray:
         """One 200 Hz step towards ``target`` (6,), arriving with ``target_velocity``; returns the new position."""
-        self.inp.target_position = list(np.asarray(target, float))
+        target = np.asarray(target, float)
         v = np.zeros(6) if target_velocity is None else np.clip(target_velocity, -self.limits.velocity,
                                                                  self.limits.velocity)
+        # Round-off (1e-15 rad/s from subtracting equal waypoints, 1e-16 rad off the target at rest) makes ruckig
+        # fail to find a profile: snap such values (1e-9 rad is far below the encoders' 1e-5 rad).
+        q, dq, ddq = self.state
+        v[np.abs(v) < 1e-9] = 0.0
+        dq[np.abs(dq) < 1e-9] = 0.0
+        ddq[np.abs(ddq) < 1e-9] = 0.0
+        at_rest = (np.abs(q - target) < 1e-9) & (dq == 0) & (ddq == 0) & (v == 0)
+        q[at_rest] = target[at_rest]
+        self.reset(q, dq, ddq)
+        self.inp.target_position = list(target)
         self.inp.target_velocity = list(v)
         self.inp.target_acceleration = [0.0] * 6
-        result = self.otg.update(self.inp, self.out)
+        try:
+            result = self.otg.update(self.inp, self.out)
+        except RuckigError as e:  # its message holds the full input
+            raise RuntimeError(f"ruckig failed towards {np.round(target, 4).tolist()}: {e}") from e
         if result not in (Result.Working, Result.Finished):
             raise RuntimeError(f"ruckig failed ({result}) towards {np.round(target, 4).tolist()}")
         self.out.pass_to_input(self.inp)

@@ -6,9 +6,12 @@ paper's zero-shot SE(3) test); cameras stay where they are, so the scene appears
 actions are in the world frame.
 
 Actions (``action_mode``): ``"pose"`` (default) is the policy's 10-D absolute TCP pose [position, rotation
-column 1, column 2, per-finger opening in m], turned into joint targets by the deploy layer's IK
-(deploy/ik.py), seeded from the current joint targets; ``"joint"`` is the agent's ``pd_joint_pos`` (6 joints +
-gripper) for scripted experts. The environment steps at 10 Hz (the policy's rate); physics runs at 100 Hz.
+column 1, column 2, per-finger opening in m], executed like on the real arm: the deploy layer's IK
+(deploy/ik.py, seeded from the current joint target) and its ruckig smoother (deploy/smoothing.py, 200 Hz,
+the same limits), whose trajectory sets the joint drive targets of every physics step. ``"joint"`` is the
+agent's ``pd_joint_pos`` (6 joints + gripper); a caller that smooths itself (the deploy loop's TwinBackend) hands
+the 200 Hz trajectory of the coming step to :meth:`PiperTwinEnv.follow_ticks`. The environment steps at 10 Hz
+(the policy's rate); physics runs at 100 Hz.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SimConfig
 
 from deploy.ik import PiperIK, action_to_matrix
+from deploy.smoothing import TICK, Smoother
 from envs.observation import policy_observation
 from envs.piper import FINGER_OPEN, READY_QPOS
 
@@ -34,6 +38,7 @@ HEAD_SIZE = (160, 120)
 HEAD_K = np.array([[151.5, 0.0, 80.0], [0.0, 151.5, 60.0], [0.0, 0.0, 1.0]])
 HEAD_EYE, HEAD_TARGET = [0.95, 0.0, 0.6], [0.3, 0.0, 0.0]
 CONTROL_FREQ, SIM_FREQ = 10, 100
+TICKS_PER_SIM_STEP = round(1 / (SIM_FREQ * TICK))  # the deploy layer's 200 Hz ticks per physics step
 
 
 def tilt_pose(tilt_deg: float) -> sapien.Pose:
@@ -105,6 +110,8 @@ class PiperTwinEnv(BaseEnv):
         self.agent.robot.set_qvel(torch.zeros(1, 8))
         self.agent.robot.set_pose(Pose.create(self.base_pose))
         self._joint_target = READY_QPOS.copy()
+        self.smoother = Smoother(READY_QPOS)
+        self._substep_targets: list[np.ndarray] = []  # arm drive targets of the coming physics steps
         self.ik_failures: list[tuple[int, str]] = []  # (step, message) of every pose the arm could not reach
         self._initialize_objects(options)
 
@@ -132,12 +139,30 @@ class PiperTwinEnv(BaseEnv):
             self.ik_failures.append((int(self._elapsed_steps[0]), result.message))
         return np.concatenate([self._joint_target, [a[9]]]).astype(np.float32)
 
+    def follow_ticks(self, q_ticks) -> None:
+        """Drive the arm along 200 Hz joint positions (n, 6) during the next step: tick 2i+1 is the target of
+        physics step i (the real arm's controller gets every tick; the 100 Hz physics every second one)."""
+        q_ticks = np.asarray(q_ticks, dtype=np.float64)
+        n = self._sim_steps_per_control * TICKS_PER_SIM_STEP
+        if q_ticks.shape != (n, 6):
+            raise ValueError(f"follow_ticks needs ({n}, 6) joint positions for one step, got {q_ticks.shape}")
+        self._substep_targets = list(q_ticks[TICKS_PER_SIM_STEP - 1 :: TICKS_PER_SIM_STEP])
+
     def _step_action(self, action):
         if action is not None and self.action_mode == "pose":
             action = self.pose_to_joint_action(common_numpy(action))
+            # One pose at a time, the next unknown: aim to come to rest at each target, as the deploy loop does at
+            # the end of a chunk (arriving with the targets' pace instead overshoots wherever the poses stop).
+            n = self._sim_steps_per_control * TICKS_PER_SIM_STEP
+            self.follow_ticks([self.smoother.tick(self._joint_target) for _ in range(n)])
         elif action is not None:
             self._joint_target = common_numpy(action).reshape(-1)[:6].astype(np.float64)
         return super()._step_action(action)
+
+    def _before_simulation_step(self):
+        if self._substep_targets:
+            q = torch.as_tensor(self._substep_targets.pop(0), dtype=torch.float32)[None]
+            self.agent.controller.controllers["arm"].set_drive_targets(q)
 
     # ---- observations --------------------------------------------------------------------------------------
     def tcp_matrix(self) -> np.ndarray:

@@ -37,3 +37,29 @@ def test_chunks_respect_every_limit_and_end_on_target(seed):
 def test_firmware_caps_are_above_the_defaults():
     limits = JointLimits()
     assert np.all(limits.velocity < 3.0) and np.all(limits.acceleration < 5.0)
+
+
+def test_resting_on_target_with_round_off_velocity():
+    """Equal waypoints give target velocities of 1e-15 rad/s; ruckig failed at rest on target (seen in the twin:
+    this is that state, digit for digit)."""
+    q = np.array([0.665953998555305, 1.84583871502652, -1.396299844835602, 2.490785453503157e-05, 1.208552770875315,
+                  0.665944970059083])
+    s = Smoother(q)
+    s.reset(q, [0, 4.640431860751627e-20, -4.235164736271502e-22, 8.788898564005346e-17, -2.220415806537755e-15, 0],
+            [0, 0, 0, 0, 3.117081245895825e-19, 0])
+    target = np.array([0.6659539985553052, 1.84583871502652, -1.396299844835603, 2.490785453505179e-05,
+                       1.208552770875316, 0.6659449700590833])
+    out = s.tick(target, np.array([1.110223024625157e-15, 0, -2.220446049250313e-15, 4.804709690005293e-16, 0,
+                                   1.110223024625157e-15]))
+    np.testing.assert_allclose(out, target, atol=1e-12)
+
+
+def test_at_rest_on_target_with_round_off_state():
+    """The second round-off failure seen in the twin: 1e-16 rad/s^2 left in the state at rest on target."""
+    q = np.array([0.1778469190998432, 1.736716687901541, -1.125188656272814, -0.007635899304358468,
+                  1.023817201514955, 0.1826086199906987])
+    s = Smoother(q)
+    s.reset(q, [-8.673617379884035e-19, 0, 0, 0, 6.794863906958102e-18, 0], [0, 0, 0, 0, -2.220446049250313e-16, 0])
+    target = q.copy()
+    target[3] = -0.00763589930435845
+    np.testing.assert_allclose(s.tick(target, np.zeros(6)), target, atol=1e-12)

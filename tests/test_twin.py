@@ -65,6 +65,35 @@ def test_pose_actions_move_the_tcp_there(env):
         env.step(np.zeros(7))
 
 
+def test_pose_actions_follow_the_deploy_smoother(env, monkeypatch):
+    """A pose far from the arm is not jumped to: IK -> ruckig at 200 Hz sets every physics step's drive target."""
+    from deploy.smoothing import JointLimits
+
+    env.reset(seed=2)
+    u = env.unwrapped
+    arm = u.agent.controller.controllers["arm"]
+    sent = []
+    original = arm.set_drive_targets
+    monkeypatch.setattr(arm, "set_drive_targets", lambda q: (sent.append(q[0].numpy().astype(float)), original(q)))
+    T = u.tcp_matrix()
+    action = np.concatenate([T[:3, 3] + [0.0, 0.15, -0.05], T[:3, 0], T[:3, 1], [0.03]])
+    q0 = u.agent.robot.get_qpos()[0, :6].numpy().astype(float)
+    for _ in range(20):
+        env.step(action)
+    per_step = [np.stack(sent[i + 1 : i + 11]) for i in range(0, len(sent), 11)]  # set_action's target, 10 ticks
+    assert len(per_step) == 20 and all(len(p) == 10 for p in per_step)
+    q = np.concatenate([q0[None], *per_step])
+    lim = JointLimits()
+    dt = 1 / 100
+    assert np.abs(np.diff(q, axis=0)).max(0).max() <= lim.velocity.max() * dt + 1e-6
+    assert np.abs(np.diff(q, 2, axis=0)).max() <= lim.acceleration.max() * dt**2 * 1.01 + 1e-6
+    far = np.abs(u._joint_target - q0).max()
+    assert far > 0.3 and np.abs(per_step[0][-1] - q0).max() < 0.5 * far  # not reached within one step
+    np.testing.assert_allclose(per_step[-1][-1], u._joint_target, atol=1e-6)  # ... but arrives and rests
+    with pytest.raises(ValueError, match=r"\(20, 6\)"):
+        u.follow_ticks(np.zeros((10, 6)))
+
+
 def test_tilt_rotates_table_robot_and_objects():
     tilted = gym.make("StackBlocks-v1", tilt_deg=10.0)
     try:
