@@ -56,6 +56,7 @@ def align_to(R: np.ndarray, up: np.ndarray) -> np.ndarray:
 GRASP_BLENDS = [1.0, 0.85, 0.7, 0.55]  # approach = (1 - b) * table normal + b * surface normal, tried in order
 PRE_GRASP = 0.05  # m back along the approach before and after a grasp
 JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint (0.5 rad/s; the firmware allows 3)
+SETTLE = 2  # steps held still before the fingers close or open: the smoothed arm trails its targets
 
 
 def solve_pose(env, T_world: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
@@ -145,9 +146,9 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
         q_high[1] = max(q_high[1] - 0.2, 0.0)  # the shoulder back: the tcp about 6 cm above pre
         high = u.base_pose.to_transformation_matrix() @ u.ik.forward(q_high)
         yield from via_joints(env, [(high, OPEN, 0, q_high), (pre, OPEN, 0, q_pre),
-                                    (T_grasp, OPEN, 0, q_grasp), (T_grasp, CLOSED, 5, q_grasp), (lift, CLOSED, 0)])
+                                    (T_grasp, OPEN, SETTLE, q_grasp), (T_grasp, CLOSED, 5, q_grasp), (lift, CLOSED, 0)])
     else:
-        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, 0), (T_grasp, CLOSED, 5), (lift, CLOSED, 0)])
+        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5), (lift, CLOSED, 0)])
     in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
     T_block = np.eye(4)
     T_block[:3, :3] = align_to(block.pose.to_transformation_matrix()[0].cpu().numpy()[:3, :3], up)
@@ -166,7 +167,7 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     T_place[:3, 3] += lag - (lag @ up) * up
     retreat = T_place.copy()
     retreat[:3, 3] += 0.025 * up
-    yield from via_joints(env, [(T_place, CLOSED, 0), (T_place, OPEN, 4), (retreat, OPEN, 0)])
+    yield from via_joints(env, [(T_place, CLOSED, SETTLE), (T_place, OPEN, 4), (retreat, OPEN, 0)])
 
 
 _SEEDS = np.random.default_rng(0).uniform([-1.5, 0.3, -2.5, -1.5, -1.2, -1.5], [1.5, 2.8, -0.3, 1.5, 1.2, 1.5], (8, 6))
@@ -355,8 +356,8 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
         pre[:3, 3] += PRE_GRASP * up
         away = down.copy()
         away[:3, 3] += 0.06 * up  # straight up, clear of the bottle, before the arm turns into the next grasp
-        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, 0), (T_grasp, CLOSED, 5), (lifted, CLOSED, 0),
-                                    (turned, CLOSED, 0), (down, CLOSED, 0), (down, OPEN, 3), (away, OPEN, 0)])
+        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5),
+                                    (lifted, CLOSED, 0), (turned, CLOSED, 0), (down, CLOSED, SETTLE), (down, OPEN, 3), (away, OPEN, 0)])
         B = actor_matrix(u.bottle)
     axis = B[:3, 2]
     bottom_dir = horizontal(-axis, up)
