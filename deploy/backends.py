@@ -86,10 +86,10 @@ class TwinBackend:
     """The ManiSkill twin (``action_mode="joint"``) as an arm: the 200 Hz targets of each 10 Hz step are collected
     and handed to the env, whose physics follows them (``PiperTwinEnv.follow_ticks``); time is the simulation's."""
 
-    def __init__(self, env, ticks_per_step: int = 20):
+    def __init__(self, env):
         if env.unwrapped.action_mode != "joint":
             raise ValueError("TwinBackend needs the env made with action_mode='joint'")
-        self.env, self.ticks_per_step = env, ticks_per_step
+        self.env, self.ticks_per_step = env, env.unwrapped.ticks_per_step
         self.t, self.last_obs, self.last_info = 0.0, None, None
         self._ticks: list[np.ndarray] = []
 

@@ -17,6 +17,7 @@ import numpy as np
 from ruckig import InputParameter, OutputParameter, Result, Ruckig, RuckigError
 
 TICK = 1 / 200
+SNAP = 1e-9  # rad, rad/s, rad/s^2: round-off below this is snapped to zero (ruckig fails on it at rest)
 
 
 @dataclass
@@ -53,21 +54,24 @@ class Smoother:
 
     def tick(self, target: np.ndarray, target_velocity: np.ndarray | None = None) -> np.ndarray:
         """One 200 Hz step towards ``target`` (6,), arriving with ``target_velocity``; returns the new position."""
-        target = np.asarray(target, float)
-        v = np.zeros(6) if target_velocity is None else np.clip(target_velocity, -self.limits.velocity,
-                                                                 self.limits.velocity)
+        target = [float(x) for x in target]
+        v = [0.0] * 6 if target_velocity is None else np.clip(target_velocity, -self.limits.velocity,
+                                                               self.limits.velocity).tolist()
         # Round-off (1e-15 rad/s from subtracting equal waypoints, 1e-16 rad off the target at rest) makes ruckig
-        # fail to find a profile: snap such values (1e-9 rad is far below the encoders' 1e-5 rad).
-        q, dq, ddq = self.state
-        v[np.abs(v) < 1e-9] = 0.0
-        dq[np.abs(dq) < 1e-9] = 0.0
-        ddq[np.abs(ddq) < 1e-9] = 0.0
-        at_rest = (np.abs(q - target) < 1e-9) & (dq == 0) & (ddq == 0) & (v == 0)
-        q[at_rest] = target[at_rest]
-        self.reset(q, dq, ddq)
-        self.inp.target_position = list(target)
-        self.inp.target_velocity = list(v)
-        self.inp.target_acceleration = [0.0] * 6
+        # fail to find a profile: snap such values (1e-9 rad is far below the encoders' 1e-5 rad). Plain floats:
+        # six of them cost less than numpy's per-call overhead on this 200 Hz path.
+        inp = self.inp
+        q, dq, ddq = inp.current_position, inp.current_velocity, inp.current_acceleration
+        for i in range(6):
+            v[i] = 0.0 if abs(v[i]) < SNAP else v[i]
+            dq[i] = 0.0 if abs(dq[i]) < SNAP else dq[i]
+            ddq[i] = 0.0 if abs(ddq[i]) < SNAP else ddq[i]
+            if v[i] == dq[i] == ddq[i] == 0.0 and abs(q[i] - target[i]) < SNAP:
+                q[i] = target[i]
+        inp.current_position, inp.current_velocity, inp.current_acceleration = q, dq, ddq
+        inp.target_position = target
+        inp.target_velocity = v
+        inp.target_acceleration = [0.0] * 6
         try:
             result = self.otg.update(self.inp, self.out)
         except RuckigError as e:  # its message holds the full input

@@ -139,11 +139,16 @@ class PiperTwinEnv(BaseEnv):
             self.ik_failures.append((int(self._elapsed_steps[0]), result.message))
         return np.concatenate([self._joint_target, [a[9]]]).astype(np.float32)
 
+    @property
+    def ticks_per_step(self) -> int:
+        """The deploy layer's 200 Hz ticks in one 10 Hz env step (20)."""
+        return self._sim_steps_per_control * TICKS_PER_SIM_STEP
+
     def follow_ticks(self, q_ticks) -> None:
         """Drive the arm along 200 Hz joint positions (n, 6) during the next step: tick 2i+1 is the target of
         physics step i (the real arm's controller gets every tick; the 100 Hz physics every second one)."""
         q_ticks = np.asarray(q_ticks, dtype=np.float64)
-        n = self._sim_steps_per_control * TICKS_PER_SIM_STEP
+        n = self.ticks_per_step
         if q_ticks.shape != (n, 6):
             raise ValueError(f"follow_ticks needs ({n}, 6) joint positions for one step, got {q_ticks.shape}")
         self._substep_targets = list(q_ticks[TICKS_PER_SIM_STEP - 1 :: TICKS_PER_SIM_STEP])
@@ -153,8 +158,7 @@ class PiperTwinEnv(BaseEnv):
             action = self.pose_to_joint_action(common_numpy(action))
             # One pose at a time, the next unknown: aim to come to rest at each target, as the deploy loop does at
             # the end of a chunk (arriving with the targets' pace instead overshoots wherever the poses stop).
-            n = self._sim_steps_per_control * TICKS_PER_SIM_STEP
-            self.follow_ticks([self.smoother.tick(self._joint_target) for _ in range(n)])
+            self.follow_ticks([self.smoother.tick(self._joint_target) for _ in range(self.ticks_per_step)])
         elif action is not None:
             self._joint_target = common_numpy(action).reshape(-1)[:6].astype(np.float64)
         return super()._step_action(action)
