@@ -53,6 +53,15 @@ def align_to(R: np.ndarray, up: np.ndarray) -> np.ndarray:
     return rotation(axis / np.linalg.norm(axis), math.acos(float(np.clip(a @ up, -1, 1)))) @ R
 
 
+def align_axis(R: np.ndarray, k: int, direction: np.ndarray) -> np.ndarray:
+    """R turned by the smallest rotation that makes its axis k equal to the unit vector ``direction``."""
+    axis = np.cross(R[:, k], direction)
+    angle = math.atan2(np.linalg.norm(axis), float(R[:, k] @ direction))
+    if np.linalg.norm(axis) < 1e-9:  # parallel, or antiparallel: any perpendicular axis turns it
+        axis = np.cross(R[:, (k + 1) % 3], direction) if angle > 1 else direction
+    return rotation(axis / np.linalg.norm(axis), angle) @ R
+
+
 GRASP_BLENDS = [1.0, 0.85, 0.7, 0.55]  # approach = (1 - b) * table normal + b * surface normal, tried in order
 PRE_GRASP = 0.05  # m back along the approach before and after a grasp
 JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint (0.5 rad/s; the firmware allows 3)
@@ -95,8 +104,14 @@ def via_joints(env, waypoints) -> Iterator[np.ndarray]:
     u = env.unwrapped
     base = u.base_pose.to_transformation_matrix()
     q = u._joint_target.copy()
+    T_prev = base @ u.ik.forward(q)
     for T_world, gripper, hold_steps, *given in waypoints:
-        q_next = given[0] if given else solve_pose(env, T_world, q)
+        if given:
+            q_next = given[0]
+        elif _same_rotation(T_prev, T_world) and np.linalg.norm(T_world[:3, 3] - T_prev[:3, 3]) < 0.1:
+            q_next = solve_along(env, T_prev, T_world, q)  # a straight move (approach, lift): stay on q's branch
+        else:
+            q_next = solve_pose(env, T_world, q)
         path = [q] + _clear_path(u, q, q_next)
         for a, b in zip(path[:-1], path[1:]):
             n = max(1, math.ceil(np.abs(b - a).max() / JOINT_SPEED))
@@ -104,7 +119,11 @@ def via_joints(env, waypoints) -> Iterator[np.ndarray]:
                 yield pose_action(base @ u.ik.forward(a + (b - a) * i / n), gripper)
         for _ in range(hold_steps):
             yield pose_action(base @ u.ik.forward(q_next), gripper)
-        q = q_next
+        q, T_prev = q_next, T_world
+
+
+def _same_rotation(A: np.ndarray, B: np.ndarray, tol_deg: float = 1.0) -> bool:
+    return np.trace(A[:3, :3].T @ B[:3, :3]) > 1 + 2 * math.cos(math.radians(tol_deg))
 
 
 def _clear_path(u, q0: np.ndarray, q1: np.ndarray, depth: int = 0) -> list[np.ndarray]:
@@ -121,14 +140,32 @@ def _clear_path(u, q0: np.ndarray, q1: np.ndarray, depth: int = 0) -> list[np.nd
     return _clear_path(u, q0, via, depth + 1) + _clear_path(u, via, q1, depth + 1)
 
 
+def faces_down(up: np.ndarray, axes=(0, 1, 2), yaw_step_deg: float = 15.0):
+    """orient() for pick_and_place: every rotation that sets the object on one of its faces (``axes`` of its frame,
+    either sign, up) at every heading about up, the tool nearest to pointing straight down first. A block held
+    from a steep slope with a tool leaning as far as the arm allowed is placed on the face that turns the tool
+    back towards vertical; the face nearest to up would lean it further out of reach."""
+    def orient(R: np.ndarray, in_hand: np.ndarray) -> list[np.ndarray]:
+        options = []
+        for k in axes:
+            for sign in (1.0, -1.0):
+                upright = align_axis(R, k, sign * up)
+                options += [rotation(up, yaw) @ upright for yaw in np.radians(np.r_[0:360:yaw_step_deg])]
+        tool_down = [-(Rk @ np.linalg.inv(in_hand)[:3, :3])[:, 2] @ up for Rk in options]
+        return [options[i] for i in np.argsort(tool_down)[::-1]]
+
+    return orient
+
+
 def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025, orient=None,
                    reconfigure=False) -> Iterator[np.ndarray]:
     """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
     then set it down upright with its centre at ``place_at()`` (called after the lift) from ``clearance`` above,
-    release and back off. ``orient(R, in_hand)`` may replace the upright block's rotation R (to fit a slot, to
-    stand a bottle up). With ``reconfigure`` the grasp may need joints far from the current ones: it is solved
-    first and the approach (from above the pre-grasp pose) from its joints, so the arm changes configuration
-    high above the object, not next to it.
+    release and back off. ``orient(R, in_hand)`` lists the rotations the block may be set down in, best first
+    (R: the block turned upright, its axis nearest to up made up; the default is R alone); the first whose place
+    and above-place tool poses the IK reaches is taken. With ``reconfigure`` the grasp may need joints far from
+    the current ones: it is solved first and the approach (from above the pre-grasp pose) from its joints, so the
+    arm changes configuration high above the object, not next to it.
 
     The place pose is computed from where the block actually sits in the hand, so the block, not the tcp,
     lands on the target. Heights stay low: with J5 limited to +-70 deg the PIPER points straight down only
@@ -150,11 +187,9 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     else:
         yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5), (lift, CLOSED, 0)])
     in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
-    T_block = np.eye(4)
-    T_block[:3, :3] = align_to(block.pose.to_transformation_matrix()[0].cpu().numpy()[:3, :3], up)
-    if orient is not None:
-        T_block[:3, :3] = orient(T_block[:3, :3], in_hand)
-    T_block[:3, 3] = place_at()
+    upright = align_to(actor_matrix(block)[:3, :3], up)
+    T_block = place_pose(env, [upright] if orient is None else orient(upright, in_hand), place_at(), in_hand,
+                         clearance * up)
     T_place = T_block @ np.linalg.inv(in_hand)
     above = T_place.copy()
     above[:3, 3] += clearance * up
@@ -168,6 +203,22 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     retreat = T_place.copy()
     retreat[:3, 3] += 0.025 * up
     yield from via_joints(env, [(T_place, CLOSED, SETTLE), (T_place, OPEN, 4), (retreat, OPEN, 0)])
+
+
+def place_pose(env, rotations, position, in_hand, lift) -> np.ndarray:
+    """The object's pose at ``position`` in the first of ``rotations`` whose tool pose, and that pose raised by
+    ``lift``, the IK reaches (none: the first, and the episode fails visibly)."""
+    for R in rotations:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, position
+        T_tool = T @ np.linalg.inv(in_hand)
+        above = T_tool.copy()
+        above[:3, 3] += lift
+        if reachable(env, T_tool, True) and reachable(env, above, True):
+            return T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = rotations[0], position
+    return T
 
 
 _SEEDS = np.random.default_rng(0).uniform([-1.5, 0.3, -2.5, -1.5, -1.2, -1.5], [1.5, 2.8, -0.3, 1.5, 1.2, 1.5], (8, 6))
@@ -231,7 +282,7 @@ def stack_blocks_expert(env) -> Iterator[np.ndarray]:
         y_hint = pose[:3, 1] if abs(pose[:3, 1] @ normal) < 0.7 else pose[:3, 0]
         y_hint = y_hint if y_hint @ tilt[:3, 1] >= 0 else -y_hint
         T_grasp, approach = grasp_frame(env, pose[:3, 3], normal, y_hint, up)
-        yield from pick_and_place(env, block, T_grasp, approach, place_at, up)
+        yield from pick_and_place(env, block, T_grasp, approach, place_at, up, orient=faces_down(up))
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
@@ -255,7 +306,7 @@ def storing_toys_expert(env) -> Iterator[np.ndarray]:
     T_grasp, approach = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y, up)
     bowl = (tilt @ np.r_[u.bowl_p, 1.0])[:3]
     yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: bowl + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01),
-                              up, clearance=BOWL_H)
+                              up, clearance=BOWL_H, orient=faces_down(up, axes=(2,)))  # flat, either side up
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
@@ -277,10 +328,10 @@ def upright_grasp(env, position, closing, up) -> tuple[np.ndarray, np.ndarray]:
 
 
 def nearest_quarter_turn(R_slot: np.ndarray, up: np.ndarray):
-    """orient() for pick_and_place: the quarter turn of the slot's axes nearest to the block's own about up."""
-    def orient(R: np.ndarray, in_hand: np.ndarray) -> np.ndarray:
+    """orient() for pick_and_place: the quarter turns of the slot's axes, nearest to the block's own first."""
+    def orient(R: np.ndarray, in_hand: np.ndarray) -> list[np.ndarray]:
         options = [R_slot @ rot_z(k * math.pi / 2) for k in range(4)]
-        return max(options, key=lambda Rk: np.trace(Rk.T @ R))
+        return sorted(options, key=lambda Rk: -np.trace(Rk.T @ R))
 
     return orient
 
@@ -368,18 +419,9 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
     mat = (tilt @ np.r_[u.mat_p, 1.0])[:3]
     target = mat + up * (2 * MAT_HALF[2] + BODY_HALF + 0.003)
 
-    def stand_up(R_aligned: np.ndarray, in_hand: np.ndarray) -> np.ndarray:
-        """Axis up; of the headings about it, the first whose tool pose the arm reaches."""
-        R0 = tilt[:3, :3]
-        for yaw in np.radians(np.r_[0:360:15]):
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = rotation(up, yaw) @ R0, target
-            T_tool = T @ np.linalg.inv(in_hand)
-            above = T_tool.copy()
-            above[:3, 3] += 0.03 * up
-            if reachable(env, T_tool, True) and reachable(env, above, True):
-                return T[:3, :3]
-        return R0
+    def stand_up(R_aligned: np.ndarray, in_hand: np.ndarray) -> list[np.ndarray]:
+        """Axis up, at every heading about it."""
+        return [rotation(up, yaw) @ tilt[:3, :3] for yaw in np.radians(np.r_[0:360:15])]
 
     yield from pick_and_place(env, u.bottle, T_grasp, approach, lambda: target, up, clearance=0.03, orient=stand_up,
                               reconfigure=True)
