@@ -53,6 +53,10 @@ def align_to(R: np.ndarray, up: np.ndarray) -> np.ndarray:
     return rotation(axis / np.linalg.norm(axis), math.acos(float(np.clip(a @ up, -1, 1)))) @ R
 
 
+def _angle(cosine: float) -> float:
+    return math.degrees(math.acos(float(np.clip(cosine, -1.0, 1.0))))
+
+
 def align_axis(R: np.ndarray, k: int, direction: np.ndarray) -> np.ndarray:
     """R turned by the smallest rotation that makes its axis k equal to the unit vector ``direction``."""
     axis = np.cross(R[:, k], direction)
@@ -64,59 +68,76 @@ def align_axis(R: np.ndarray, k: int, direction: np.ndarray) -> np.ndarray:
 
 GRASP_BLENDS = [1.0, 0.85, 0.7, 0.55]  # approach = (1 - b) * table normal + b * surface normal, tried in order
 PRE_GRASP = 0.05  # m back along the approach before and after a grasp
-JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint (0.5 rad/s; the firmware allows 3)
+JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint near objects (0.5 rad/s; the firmware allows 3)
+TRANSIT_SPEED = 0.1  # rad per step between objects, the hand empty
+RETREAT = 0.05  # m straight up after letting go: the fingertips clear the object before the arm moves on
 SETTLE = 2  # steps held still before the fingers close or open: the smoothed arm trails its targets
 
 
-def solve_pose(env, T_world: np.ndarray, q_seed: np.ndarray) -> np.ndarray:
-    """Joints for a world-frame tcp pose: from q_seed, else from fixed seeds and the IK atlas's nearest."""
+def solve_pose(env, T_world: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Joints for a world-frame tcp pose, from q_seed, else from fixed seeds and the IK atlas's nearest, and
+    whether they reach it (else they are the IK's best effort)."""
     u = env.unwrapped
     T = np.linalg.inv(u.base_pose.to_transformation_matrix()) @ T_world
     result = u.ik.solve(T[None], q_seed)
     if not result.ok:
         result = u.ik.solve(T[None], q_seed, extra_seeds=np.vstack([_SEEDS, u.ik.nearby_seeds(T)]))
-    return result.q[0]
+    reached = result.pos_err[0] <= u.ik.pos_tolerance and result.rot_err[0] <= u.ik.rot_tolerance
+    return result.q[0], bool(reached)
 
 
-def solve_along(env, T_from: np.ndarray, T_to: np.ndarray, q_from: np.ndarray, steps: int = 5) -> np.ndarray:
-    """Joints for T_to reached by continuation from (T_from, q_from) in small Cartesian steps, so they stay on
-    q_from's branch (a plain solve may land on another branch and swing the arm next to the object)."""
+def solve_along(env, T_from: np.ndarray, T_to: np.ndarray, q_from: np.ndarray,
+                step: float = 0.01) -> list[np.ndarray] | None:
+    """Joints along the straight line from T_from (joints q_from) to T_to (same rotation), one per ``step``
+    metres, each solved from the last: they stay on q_from's branch and keep the tool on the line (a plain solve
+    may land on another branch, and joint interpolation between branches swings the arm next to the object).
+    None where the branch does not reach the whole line."""
     u = env.unwrapped
     base_inv = np.linalg.inv(u.base_pose.to_transformation_matrix())
-    q = q_from
-    for s in np.linspace(0, 1, steps + 1)[1:]:
+    q, path = q_from, []
+    n = max(1, math.ceil(np.linalg.norm(T_to[:3, 3] - T_from[:3, 3]) / step))
+    for s in np.linspace(0, 1, n + 1)[1:]:
         T = T_to.copy()
         T[:3, 3] = (1 - s) * T_from[:3, 3] + s * T_to[:3, 3]
         result = u.ik.solve((base_inv @ T)[None], q)
         if result.pos_err[0] > 0.002:
-            return solve_pose(env, T_to, q)
+            return None
         q = result.q[0]
-    return q
+        path.append(q)
+    return path
 
 
 def via_joints(env, waypoints) -> Iterator[np.ndarray]:
     """Go through tcp waypoints [(T_world, gripper, hold_steps[, q])] by interpolating in joint space.
 
-    Each waypoint is solved once (from the previous solution, else from several seeds), unless its joints q
-    are given; the 10-D actions are the forward kinematics of the interpolated joints, so every intermediate
-    pose is reachable and consecutive poses never change IK branch.
+    Each waypoint is solved once unless its joints are given (q (6,), or a straight path to it (n, 6)): a short
+    move at a fixed rotation (lift, descent) by continuation along the straight line, at JOINT_SPEED; any other
+    is a transit (from the previous solution, else from several seeds; via _clear_path), at TRANSIT_SPEED with
+    the fingers open. The 10-D actions are the forward kinematics of the interpolated joints, so every
+    intermediate pose is reachable and consecutive poses never change IK branch.
     """
     u = env.unwrapped
     base = u.base_pose.to_transformation_matrix()
     q = u._joint_target.copy()
     T_prev = base @ u.ik.forward(q)
     for T_world, gripper, hold_steps, *given in waypoints:
-        if given:
-            q_next = given[0]
-        elif _same_rotation(T_prev, T_world) and np.linalg.norm(T_world[:3, 3] - T_prev[:3, 3]) < 0.1:
-            q_next = solve_along(env, T_prev, T_world, q)  # a straight move (approach, lift): stay on q's branch
+        straight = None
+        if given and np.ndim(given[0]) == 2:
+            straight = list(given[0])
+        elif not given and _same_rotation(T_prev, T_world) and np.linalg.norm(T_world[:3, 3] - T_prev[:3, 3]) < 0.1:
+            straight = solve_along(env, T_prev, T_world, q)
+        if straight is not None:
+            path, speed = [q] + straight, JOINT_SPEED
         else:
-            q_next = solve_pose(env, T_world, q)
-        path = [q] + _clear_path(u, q, q_next)
+            path = [q] + _clear_path(u, q, given[0] if given else solve_pose(env, T_world, q)[0])
+            speed = TRANSIT_SPEED if gripper > 0 else JOINT_SPEED  # an object in the hand moves slowly
+        q_next = path[-1]
         for a, b in zip(path[:-1], path[1:]):
-            n = max(1, math.ceil(np.abs(b - a).max() / JOINT_SPEED))
+            n = max(1, math.ceil(np.abs(b - a).max() / speed))
             for i in range(1, n + 1):
                 yield pose_action(base @ u.ik.forward(a + (b - a) * i / n), gripper)
+        if speed == TRANSIT_SPEED:  # the arm trails a fast transit: let it arrive before a straight move starts
+            hold_steps = max(hold_steps, SETTLE)
         for _ in range(hold_steps):
             yield pose_action(base @ u.ik.forward(q_next), gripper)
         q, T_prev = q_next, T_world
@@ -142,17 +163,20 @@ def _clear_path(u, q0: np.ndarray, q1: np.ndarray, depth: int = 0) -> list[np.nd
 
 def faces_down(up: np.ndarray, axes=(0, 1, 2), yaw_step_deg: float = 15.0):
     """orient() for pick_and_place: every rotation that sets the object on one of its faces (``axes`` of its frame,
-    either sign, up) at every heading about up, the tool nearest to pointing straight down first. A block held
-    from a steep slope with a tool leaning as far as the arm allowed is placed on the face that turns the tool
-    back towards vertical; the face nearest to up would lean it further out of reach."""
+    either sign, up) at every heading about up, ranked by the tool's lean from vertical plus its turn from where
+    it is (degrees, smallest first). A block held from a steep slope with a tool leaning as far as the arm
+    allowed is placed on the face that turns the tool back towards vertical (the face nearest to up would lean
+    it further, out of reach), at the heading that spares the wrist a long turn."""
     def orient(R: np.ndarray, in_hand: np.ndarray) -> list[np.ndarray]:
         options = []
         for k in axes:
             for sign in (1.0, -1.0):
                 upright = align_axis(R, k, sign * up)
                 options += [rotation(up, yaw) @ upright for yaw in np.radians(np.r_[0:360:yaw_step_deg])]
-        tool_down = [-(Rk @ np.linalg.inv(in_hand)[:3, :3])[:, 2] @ up for Rk in options]
-        return [options[i] for i in np.argsort(tool_down)[::-1]]
+        tool_in_object = np.linalg.inv(in_hand)[:3, :3]
+        lean = [_angle(-(Rk @ tool_in_object)[:, 2] @ up) for Rk in options]
+        turn = [_angle((np.trace(Rk @ R.T) - 1) / 2) for Rk in options]  # the tool turns as the object does
+        return [options[i] for i in np.argsort(np.add(lean, turn), kind="stable")]
 
     return orient
 
@@ -174,18 +198,27 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     u = env.unwrapped
     pre = T_grasp.copy()
     pre[:3, 3] += (PRE_GRASP / 2 if reconfigure else PRE_GRASP) * np.asarray(approach)  # a far branch has less room
-    lift = T_grasp.copy()
-    lift[:3, 3] += 0.03 * np.asarray(approach) + 0.03 * up
-    if reconfigure:
-        q_grasp = solve_pose(env, T_grasp, u._joint_target)
-        q_pre = solve_along(env, T_grasp, pre, q_grasp)
-        q_high = q_pre.copy()
-        q_high[1] = max(q_high[1] - 0.2, 0.0)  # the shoulder back: the tcp about 6 cm above pre
-        high = u.base_pose.to_transformation_matrix() @ u.ik.forward(q_high)
-        yield from via_joints(env, [(high, OPEN, 0, q_high), (pre, OPEN, 0, q_pre),
-                                    (T_grasp, OPEN, SETTLE, q_grasp), (T_grasp, CLOSED, 5, q_grasp), (lift, CLOSED, 0)])
+    lifts = [T_grasp.copy(), T_grasp.copy()]  # back along the approach and up, else straight up
+    lifts[0][:3, 3] += 0.03 * np.asarray(approach) + 0.03 * up
+    lifts[1][:3, 3] += 0.04 * up
+    path = approach_path(env, T_grasp, pre, u._joint_target)
+    if path is None:  # no single branch holds the approach: best effort, the episode fails visibly
+        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5), (lifts[0], CLOSED, 0)])
     else:
-        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5), (lift, CLOSED, 0)])
+        q_pre, q_grasp = path[0], path[-1]
+        high = []
+        if reconfigure:
+            q_high = q_pre.copy()
+            q_high[1] = max(q_high[1] - 0.2, 0.0)  # the shoulder back: the tcp about 6 cm above pre
+            high = [(u.base_pose.to_transformation_matrix() @ u.ik.forward(q_high), OPEN, 0, q_high)]
+        lift = (lifts[0], CLOSED, 0)
+        for T in lifts:
+            lift_path = solve_along(env, T_grasp, T, q_grasp)
+            if lift_path is not None:
+                lift = (T, CLOSED, 0, np.array(lift_path))
+                break
+        yield from via_joints(env, high + [(pre, OPEN, 0, q_pre), (T_grasp, OPEN, SETTLE, np.array(path[1:])),
+                                           (T_grasp, CLOSED, 5, q_grasp), lift])
     in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
     upright = align_to(actor_matrix(block)[:3, :3], up)
     T_block = place_pose(env, [upright] if orient is None else orient(upright, in_hand), place_at(), in_hand,
@@ -201,7 +234,7 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     lag = above[:3, 3] - tcp[:3, 3]
     T_place[:3, 3] += lag - (lag @ up) * up
     retreat = T_place.copy()
-    retreat[:3, 3] += 0.025 * up
+    retreat[:3, 3] += RETREAT * up
     yield from via_joints(env, [(T_place, CLOSED, SETTLE), (T_place, OPEN, 4), (retreat, OPEN, 0)])
 
 
@@ -254,15 +287,37 @@ def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.nda
     return first_reachable(env, approaches, closing_hint, position) or (frame(-n, closing_hint, position), n)
 
 
+def approach_path(env, T_grasp: np.ndarray, pre: np.ndarray, q_near: np.ndarray) -> list[np.ndarray] | None:
+    """Joints along the straight approach from the pre-grasp pose to T_grasp, all on one IK branch (the two poses
+    solved on their own may sit on different branches, and the arm would swing between them next to the
+    object): pre solved near q_near and continued to the grasp, else the grasp solved near q_near and continued
+    back to pre, else the same from half as far back (near a joint limit the branch that reaches the grasp may
+    end short of pre). None if no branch holds the approach."""
+    q_grasp, grasp_ok = solve_pose(env, T_grasp, q_near)
+    for fraction in (1.0, 0.5):
+        start = pre.copy()
+        start[:3, 3] = T_grasp[:3, 3] + fraction * (pre[:3, 3] - T_grasp[:3, 3])
+        q_pre, ok = solve_pose(env, start, q_near)
+        forward = solve_along(env, start, T_grasp, q_pre) if ok else None
+        if forward is not None:
+            return [q_pre] + forward
+        back = solve_along(env, T_grasp, start, q_grasp) if grasp_ok else None
+        if back is not None:
+            return back[::-1] + [q_grasp]
+    return None
+
+
 def first_reachable(env, approaches, closing, position):
-    """(T_grasp, approach) for the first unit approach direction whose grasp and pre-grasp poses the IK
-    reaches, or None."""
+    """(T_grasp, approach) for the first unit approach direction whose straight approach from the pre-grasp
+    pose the arm can follow on one IK branch, closing along ``closing`` or, the fingers being mirror images,
+    its opposite (half a turn of the wrist, which J6's +-120 deg may not allow the other way), or None."""
     for a in approaches:
-        T = frame(-a, closing, position)
-        pre = T.copy()
-        pre[:3, 3] += PRE_GRASP * a
-        if reachable(env, T) and reachable(env, pre):
-            return T, a
+        for c in (closing, -np.asarray(closing)):
+            T = frame(-a, c, position)
+            pre = T.copy()
+            pre[:3, 3] += PRE_GRASP * a
+            if approach_path(env, T, pre, env.unwrapped._joint_target) is not None:
+                return T, a
     return None
 
 
@@ -274,14 +329,15 @@ def stack_blocks_expert(env) -> Iterator[np.ndarray]:
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]  # the table's normal
     normal = tilt[:3, :3] @ u.slope_R[:, 2]  # out of the slope
-    side = -1.0 if u.slope_p[1] >= 0 else 1.0
+    red, green = (np.linalg.inv(tilt) @ T for T in u.block_poses())
+    side = 1.0 if red[1, 3] >= green[1, 3] else -1.0  # beside the red block's end: carrying it clears the green
     spot = (tilt @ np.array([0.22, 0.17 * side, BLOCK / 2 + 0.002, 1.0]))[:3]
     targets = [lambda: spot, lambda: u.block_poses()[0][:3, 3] + up * (BLOCK + 0.003)]
     for block, place_at in zip(u.blocks, targets):
         pose = block.pose.to_transformation_matrix()[0].cpu().numpy()  # read when this pick starts
         y_hint = pose[:3, 1] if abs(pose[:3, 1] @ normal) < 0.7 else pose[:3, 0]
         y_hint = y_hint if y_hint @ tilt[:3, 1] >= 0 else -y_hint
-        T_grasp, approach = grasp_frame(env, pose[:3, 3], normal, y_hint, up)
+        T_grasp, approach = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y_hint, up)  # tips clear of the board
         yield from pick_and_place(env, block, T_grasp, approach, place_at, up, orient=faces_down(up))
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
@@ -415,7 +471,8 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
     approach = math.cos(BOTTLE_LEAN) * up - math.sin(BOTTLE_LEAN) * bottom_dir  # out of the bottle, up and back
     closing = horizontal(np.cross(up, axis), up)
     closing = closing if closing @ tilt[:3, 1] >= 0 else -closing
-    T_grasp = frame(-approach, closing, B[:3, 3] + up * 0.006)  # at the centre: no torque to turn it
+    centre = B[:3, 3] + up * 0.006  # at the centre: no torque to turn it
+    T_grasp = (first_reachable(env, [approach], closing, centre) or (frame(-approach, closing, centre),))[0]
     mat = (tilt @ np.r_[u.mat_p, 1.0])[:3]
     target = mat + up * (2 * MAT_HALF[2] + BODY_HALF + 0.003)
 
