@@ -290,20 +290,20 @@ def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.nda
 def approach_path(env, T_grasp: np.ndarray, pre: np.ndarray, q_near: np.ndarray) -> list[np.ndarray] | None:
     """Joints along the straight approach from the pre-grasp pose to T_grasp, all on one IK branch (the two poses
     solved on their own may sit on different branches, and the arm would swing between them next to the
-    object): pre solved near q_near and continued to the grasp, else the grasp solved near q_near and continued
-    back to pre, else the same from half as far back (near a joint limit the branch that reaches the grasp may
+    object): the grasp solved near q_near and continued back to pre, else pre solved near q_near and continued
+    to the grasp, else the same from half as far back (near a joint limit the branch that reaches the grasp may
     end short of pre). None if no branch holds the approach."""
     q_grasp, grasp_ok = solve_pose(env, T_grasp, q_near)
     for fraction in (1.0, 0.5):
         start = pre.copy()
         start[:3, 3] = T_grasp[:3, 3] + fraction * (pre[:3, 3] - T_grasp[:3, 3])
+        back = solve_along(env, T_grasp, start, q_grasp) if grasp_ok else None
+        if back is not None:
+            return back[::-1] + [q_grasp]
         q_pre, ok = solve_pose(env, start, q_near)
         forward = solve_along(env, start, T_grasp, q_pre) if ok else None
         if forward is not None:
             return [q_pre] + forward
-        back = solve_along(env, T_grasp, start, q_grasp) if grasp_ok else None
-        if back is not None:
-            return back[::-1] + [q_grasp]
     return None
 
 
