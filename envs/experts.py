@@ -163,8 +163,8 @@ def _clear_path(u, q0: np.ndarray, q1: np.ndarray, depth: int = 0) -> list[np.nd
 
 def faces_down(up: np.ndarray, axes=(0, 1, 2), yaw_step_deg: float = 15.0):
     """orient() for pick_and_place: every rotation that sets the object on one of its faces (``axes`` of its frame,
-    either sign, up) at every heading about up, ranked by the tool's lean from vertical plus its turn from where
-    it is (degrees, smallest first). A block held from a steep slope with a tool leaning as far as the arm
+    either sign, up) at every heading about up, ranked by the tool's lean from vertical plus half its turn from
+    where it is (degrees, smallest first; a turn that stands the tool up is worth making). A block held from a steep slope with a tool leaning as far as the arm
     allowed is placed on the face that turns the tool back towards vertical (the face nearest to up would lean
     it further, out of reach), at the heading that spares the wrist a long turn."""
     def orient(R: np.ndarray, in_hand: np.ndarray) -> list[np.ndarray]:
@@ -176,7 +176,7 @@ def faces_down(up: np.ndarray, axes=(0, 1, 2), yaw_step_deg: float = 15.0):
         tool_in_object = np.linalg.inv(in_hand)[:3, :3]
         lean = [_angle(-(Rk @ tool_in_object)[:, 2] @ up) for Rk in options]
         turn = [_angle((np.trace(Rk @ R.T) - 1) / 2) for Rk in options]  # the tool turns as the object does
-        return [options[i] for i in np.argsort(np.add(lean, turn), kind="stable")]
+        return [options[i] for i in np.argsort(np.add(lean, np.multiply(turn, 0.5)), kind="stable")]
 
     return orient
 
