@@ -186,3 +186,16 @@ def test_policy_config_never_changes_a_shared_network_config():
     assert (a.network.n_times, a.network.fusion) == (2, "none")
     assert (b.network.n_times, b.network.fusion) == (1, "cat")
     assert (net.n_times, net.fusion) == (1, "fem")
+
+
+def test_training_works_after_inference_filled_the_constant_caches():
+    """predict_action runs under torch.inference_mode; constants it builds first (irreps._CG_CACHE) must still
+    serve a training step's backward pass afterwards."""
+    from e3flow.model import irreps
+
+    irreps._CG_CACHE.clear()
+    policy = tiny_policy()
+    policy.predict_action(observation(B=1))
+    loss, _ = policy.forward({**observation(B=2), "action": torch.randn(2, policy.config.horizon, 10)})
+    loss.backward()  # raised "Inference tensors cannot be saved for backward" before irreps._cached
+    assert torch.isfinite(loss) and any(p.grad is not None for p in policy.network.parameters())

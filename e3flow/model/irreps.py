@@ -48,20 +48,27 @@ def edge_frame_rotation(vec: torch.Tensor) -> torch.Tensor:
 _CG_CACHE: dict = {}
 
 
+def _cached(key, build):
+    """A constant built once per key. Built outside inference mode: a constant first made during
+    predict_action (torch.inference_mode) could not be saved for backward in a later training step."""
+    if key not in _CG_CACHE:
+        with torch.inference_mode(False):
+            _CG_CACHE[key] = build()
+    return _CG_CACHE[key]
+
+
 def _symmetric_traceless_basis(dtype, device) -> torch.Tensor:
     """e3nn's (1 x 1 -> 2) Clebsch-Gordan tensor as an isometry (9, 5): (R x R) Q = Q D2(R)."""
-    key = (dtype, device)
-    if key not in _CG_CACHE:
+    def build():
         q = o3.wigner_3j(1, 1, 2, dtype=torch.float64).reshape(9, 5)
-        q = q / q[:, 0].norm()
-        _CG_CACHE[key] = q.to(dtype=dtype, device=device)
-    return _CG_CACHE[key]
+        return (q / q[:, 0].norm()).to(dtype=dtype, device=device)
+
+    return _cached((dtype, device), build)
 
 
 def _wigner_map(lmax: int, dtype, device) -> torch.Tensor:
     """Constant (1 + 9 + 81, n*n) matrix taking [1, R, R x R] (flattened) to the block-diagonal Wigner-D."""
-    key = ("map", lmax, dtype, device)
-    if key not in _CG_CACHE:
+    def build():
         n = num_coefficients(lmax)
         m = torch.zeros(1 + 9 + 81, n, n, dtype=torch.float64)
         m[0, 0, 0] = 1.0
@@ -71,8 +78,9 @@ def _wigner_map(lmax: int, dtype, device) -> torch.Tensor:
             # D_2[i, j] = sum Q[a, c, i] R[a, b] R[c, d] Q[b, d, j], Q the 1 x 1 -> 2 Clebsch-Gordan isometry
             q = _symmetric_traceless_basis(torch.float64, "cpu").reshape(3, 3, 5)
             m[10:, 4:9, 4:9] = torch.einsum("aci,bdj->abcdij", q, q).reshape(81, 5, 5)
-        _CG_CACHE[key] = m.reshape(91, n * n).to(dtype=dtype, device=device)
-    return _CG_CACHE[key]
+        return m.reshape(91, n * n).to(dtype=dtype, device=device)
+
+    return _cached(("map", lmax, dtype, device), build)
 
 
 def wigner_matrix(R: torch.Tensor, lmax: int) -> torch.Tensor:
@@ -127,12 +135,12 @@ class DegreeLinear(nn.Module):
 
 def _order_maps(lmax: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
     """For the l >= 1 coefficients: indicator (lmax, n-1) of their degree, and their degree - 1 as indices."""
-    key = ("orders", lmax, dtype, device)
-    if key not in _CG_CACHE:
+    def build():
         degree = torch.tensor([l for l in range(1, lmax + 1) for _ in range(2 * l + 1)], device=device)
         indicator = (degree == torch.arange(1, lmax + 1, device=device).unsqueeze(-1)).to(dtype)
-        _CG_CACHE[key] = (indicator, degree - 1)
-    return _CG_CACHE[key]
+        return indicator, degree - 1
+
+    return _cached(("orders", lmax, dtype, device), build)
 
 
 def sum_orders(x_hi: torch.Tensor, lmax: int) -> torch.Tensor:
