@@ -182,10 +182,11 @@ def faces_down(up: np.ndarray, axes=(0, 1, 2), yaw_step_deg: float = 15.0):
 
 
 def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025, orient=None,
-                   reconfigure=False) -> Iterator[np.ndarray]:
+                   reconfigure=False, approach_joints=None) -> Iterator[np.ndarray]:
     """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
     then set it down upright with its centre at ``place_at()`` (called after the lift) from ``clearance`` above,
-    release and back off. ``orient(R, in_hand)`` lists the rotations the block may be set down in, best first
+    release and back off (``approach_joints``: the approach as first_reachable planned it from the current
+    joints, else planned here). ``orient(R, in_hand)`` lists the rotations the block may be set down in, best first
     (R: the block turned upright, its axis nearest to up made up; the default is R alone); the first whose place
     and above-place tool poses the IK reaches is taken. With ``reconfigure`` the grasp may need joints far from
     the current ones: it is solved first and the approach (from above the pre-grasp pose) from its joints, so the
@@ -201,7 +202,7 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     lifts = [T_grasp.copy(), T_grasp.copy()]  # back along the approach and up, else straight up
     lifts[0][:3, 3] += 0.03 * np.asarray(approach) + 0.03 * up
     lifts[1][:3, 3] += 0.04 * up
-    path = approach_path(env, T_grasp, pre, u._joint_target)
+    path = approach_joints if approach_joints is not None else approach_path(env, T_grasp, pre, u._joint_target)
     if path is None:  # no single branch holds the approach: best effort, the episode fails visibly
         yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5), (lifts[0], CLOSED, 0)])
     else:
@@ -270,7 +271,7 @@ def reachable(env, T_world: np.ndarray, reconfigure: bool = False) -> bool:
     return result.ok or (reconfigure and "jumps" in result.message)
 
 
-def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.ndarray, np.ndarray]:
+def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.ndarray, np.ndarray, list | None]:
     """A reachable grasp pose and its approach direction (unit, pointing out of the surface).
 
     The fingers close on the faces along ``closing_hint``; the approach starts along the surface normal and
@@ -278,13 +279,13 @@ def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.nda
     tool leaning outwards more than about 30 deg from vertical is reachable only with J4 near +-90 deg, which
     tilts the closing axis). A block whose closing faces are not vertical slips out of a straight-down grasp,
     so the lean stays partial (more blends, down to straight down, rescued 1 of 14 steep seeds).
-    Returns (T_grasp, approach).
+    Returns (T_grasp, approach, approach joints or None).
     """
     n = np.asarray(out_of_surface, float)
     approaches = [(1 - b) * np.asarray(up, float) + b * n for b in GRASP_BLENDS]
     approaches = [a / np.linalg.norm(a) for a in approaches]
     # none reachable: let the episode fail visibly, the IK reports how far off it is
-    return first_reachable(env, approaches, closing_hint, position) or (frame(-n, closing_hint, position), n)
+    return first_reachable(env, approaches, closing_hint, position) or (frame(-n, closing_hint, position), n, None)
 
 
 def approach_path(env, T_grasp: np.ndarray, pre: np.ndarray, q_near: np.ndarray) -> list[np.ndarray] | None:
@@ -308,16 +309,18 @@ def approach_path(env, T_grasp: np.ndarray, pre: np.ndarray, q_near: np.ndarray)
 
 
 def first_reachable(env, approaches, closing, position):
-    """(T_grasp, approach) for the first unit approach direction whose straight approach from the pre-grasp
-    pose the arm can follow on one IK branch, closing along ``closing`` or, the fingers being mirror images,
-    its opposite (half a turn of the wrist, which J6's +-120 deg may not allow the other way), or None."""
+    """(T_grasp, approach, joints of that approach) for the first unit approach direction whose straight approach
+    from the pre-grasp pose the arm can follow on one IK branch, closing along ``closing`` or, the fingers being
+    mirror images, its opposite (half a turn of the wrist, which J6's +-120 deg may not allow the other way), or
+    None. The joints are planned from the current ones: pass them to pick_and_place before the arm moves."""
     for a in approaches:
         for c in (closing, -np.asarray(closing)):
             T = frame(-a, c, position)
             pre = T.copy()
             pre[:3, 3] += PRE_GRASP * a
-            if approach_path(env, T, pre, env.unwrapped._joint_target) is not None:
-                return T, a
+            path = approach_path(env, T, pre, env.unwrapped._joint_target)
+            if path is not None:
+                return T, a, path
     return None
 
 
@@ -337,8 +340,8 @@ def stack_blocks_expert(env) -> Iterator[np.ndarray]:
         pose = block.pose.to_transformation_matrix()[0].cpu().numpy()  # read when this pick starts
         y_hint = pose[:3, 1] if abs(pose[:3, 1] @ normal) < 0.7 else pose[:3, 0]
         y_hint = y_hint if y_hint @ tilt[:3, 1] >= 0 else -y_hint
-        T_grasp, approach = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y_hint, up)  # tips clear of the board
-        yield from pick_and_place(env, block, T_grasp, approach, place_at, up, orient=faces_down(up))
+        T_grasp, approach, joints = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y_hint, up)  # tips clear of the board
+        yield from pick_and_place(env, block, T_grasp, approach, place_at, up, orient=faces_down(up), approach_joints=joints)
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
@@ -359,19 +362,20 @@ def storing_toys_expert(env) -> Iterator[np.ndarray]:
     pose = actor_matrix(u.toy)
     y = pose[:3, 1] if pose[:3, 1] @ tilt[:3, 1] >= 0 else -pose[:3, 1]  # across the body, clear of the head
     # the fingertips reach 15 mm past the tcp: grasp above the body's centre, so they stay clear of the board
-    T_grasp, approach = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y, up)
+    T_grasp, approach, joints = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y, up)
     bowl = (tilt @ np.r_[u.bowl_p, 1.0])[:3]
     yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: bowl + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01),
-                              up, clearance=BOWL_H, orient=faces_down(up, axes=(2,)))  # flat, either side up
+                              up, clearance=BOWL_H, orient=faces_down(up, axes=(2,)), approach_joints=joints)
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
 LEANS_DEG = (0.0, 20.0, 35.0)  # tool lean from vertical for side-pinching upright objects, tried in order
 
 
-def upright_grasp(env, position, closing, up) -> tuple[np.ndarray, np.ndarray]:
+def upright_grasp(env, position, closing, up) -> tuple[np.ndarray, np.ndarray, list | None]:
     """Pinch an upright object across ``closing`` from above, the tool leaning outwards (away from the base)
-    about the closing axis as far as needed for the IK to reach it. Returns (T_grasp, approach)."""
+    about the closing axis as far as needed for the IK to reach it. Returns (T_grasp, approach, approach joints
+    or None)."""
     u = env.unwrapped
     base = u.base_pose.to_transformation_matrix()
     closing = closing - (closing @ up) * up
@@ -380,7 +384,7 @@ def upright_grasp(env, position, closing, up) -> tuple[np.ndarray, np.ndarray]:
     radial = radial - (radial @ up) * up - (radial @ closing) * closing
     radial /= np.linalg.norm(radial)
     approaches = [math.cos(lean) * up - math.sin(lean) * radial for lean in np.radians(LEANS_DEG)]
-    return first_reachable(env, approaches, closing, position) or (frame(-up, closing, position), up)
+    return first_reachable(env, approaches, closing, position) or (frame(-up, closing, position), up, None)
 
 
 def nearest_quarter_turn(R_slot: np.ndarray, up: np.ndarray):
@@ -403,11 +407,11 @@ def assembly_expert(env) -> Iterator[np.ndarray]:
     for name, peg in u.pegs.items():
         pose = actor_matrix(peg)
         closing = closing_axis(pose[:3, :3], up, tilt) if name == "cuboid" else tilt[:3, 1]
-        T_grasp, approach = upright_grasp(env, pose[:3, 3] + up * (PEG_HALF_H - 0.012), closing, up)
+        T_grasp, approach, joints = upright_grasp(env, pose[:3, 3] + up * (PEG_HALF_H - 0.012), closing, up)
         slot = u.slot_matrix(name)
         orient = nearest_quarter_turn(slot[:3, :3], up) if name == "cuboid" else None
         yield from pick_and_place(env, peg, T_grasp, approach, lambda: slot[:3, 3] + up * (PEG_HALF_H + 0.002), up,
-                                  clearance=0.03, orient=orient)
+                                  clearance=0.03, orient=orient, approach_joints=joints)
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
