@@ -29,6 +29,7 @@ import numpy as np
 
 from e3flow.policy import OBS_KEYS  # the policy's observation keys are the file's obs datasets
 from e3flow.train import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id
+from envs.tasks import TASKS_REVISION
 
 FORMAT_VERSION = 1
 MAX_ATTEMPTS_PER_DEMO = 20
@@ -66,7 +67,7 @@ def env_args(task: str, tilt_deg: float) -> dict:
     from envs.twin import CONTROL_FREQ, HEAD_EYE, HEAD_K, HEAD_SIZE, HEAD_TARGET, SIM_FREQ
 
     return {"env_name": TASKS[task], "task": task, "type": "maniskill_piper_twin", "format_version": FORMAT_VERSION,
-            "env_version": mani_skill.__version__,
+            "env_version": mani_skill.__version__, "tasks_revision": TASKS_REVISION,
             "env_kwargs": {"tilt_deg": tilt_deg, "action_mode": "pose", "control_freq": CONTROL_FREQ,
                            "sim_freq": SIM_FREQ, "robot": "piper",
                            "action": "10-D absolute tcp pose: position, rotation column 1, column 2, finger opening (m)",
@@ -122,7 +123,8 @@ def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
 # ---- the run --------------------------------------------------------------------------------------------------
 def _parts_dir(args) -> Path:
     parts = args.out.with_name(args.out.name + ".parts")
-    settings = {"task": args.task, "seed": args.seed, "tilt_deg": args.tilt_deg, "format_version": FORMAT_VERSION}
+    settings = {"task": args.task, "seed": args.seed, "tilt_deg": args.tilt_deg, "format_version": FORMAT_VERSION,
+                "tasks_revision": TASKS_REVISION}
     meta = parts / "settings.json"
     if parts.exists() and meta.is_file():
         old = json.loads(meta.read_text())

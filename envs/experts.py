@@ -53,6 +53,17 @@ def align_to(R: np.ndarray, up: np.ndarray) -> np.ndarray:
     return rotation(axis / np.linalg.norm(axis), math.acos(float(np.clip(a @ up, -1, 1)))) @ R
 
 
+def turn_towards(R_from: np.ndarray, R_to: np.ndarray, share: float) -> np.ndarray:
+    """The rotation ``share`` (0-1) of the way from R_from to R_to, about the one axis that turns one into the
+    other."""
+    D = R_to @ R_from.T
+    axis = np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+    angle = math.atan2(np.linalg.norm(axis) / 2, (np.trace(D) - 1) / 2)
+    if np.linalg.norm(axis) < 1e-12:
+        return R_to if share == 1.0 else R_from  # the same rotation (or half a turn apart: no unique axis)
+    return rotation(axis / np.linalg.norm(axis), share * angle) @ R_from
+
+
 def _angle(cosine: float) -> float:
     return math.degrees(math.acos(float(np.clip(cosine, -1.0, 1.0))))
 
@@ -66,6 +77,8 @@ def align_axis(R: np.ndarray, k: int, direction: np.ndarray) -> np.ndarray:
     return rotation(axis / np.linalg.norm(axis), angle) @ R
 
 
+GRASP_LEAN_DEG = 35.0  # a tool leaning further than this from vertical is reached, near the table, at the edge
+GRASP_TURN_STEP_DEG = 15.0  # the approach turns about the closing axis in these steps, from the surface normal
 GRASP_BLENDS = [1.0, 0.85, 0.7, 0.55]  # approach = (1 - b) * table normal + b * surface normal, tried in order
 PRE_GRASP = 0.05  # m back along the approach before and after a grasp
 JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint near objects (0.5 rad/s; the firmware allows 3)
@@ -81,7 +94,7 @@ def solve_pose(env, T_world: np.ndarray, q_seed: np.ndarray) -> tuple[np.ndarray
     T = np.linalg.inv(u.base_pose.to_transformation_matrix()) @ T_world
     result = u.ik.solve(T[None], q_seed)
     if not result.ok:
-        result = u.ik.solve(T[None], q_seed, extra_seeds=np.vstack([_SEEDS, u.ik.nearby_seeds(T)]))
+        result = u.ik.solve(T[None], q_seed, extra_seeds=_seeds(u, T, reconfigure=True))
     reached = result.pos_err[0] <= u.ik.pos_tolerance and result.rot_err[0] <= u.ik.rot_tolerance
     return result.q[0], bool(reached)
 
@@ -182,7 +195,7 @@ def faces_down(up: np.ndarray, axes=(0, 1, 2), yaw_step_deg: float = 15.0):
 
 
 def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025, orient=None,
-                   reconfigure=False, approach_joints=None) -> Iterator[np.ndarray]:
+                   reconfigure=False, approach_joints=None):
     """Grasp ``block`` (an actor) at T_grasp, approaching back along ``approach`` (unit, out of the surface), lift,
     then set it down upright with its centre at ``place_at()`` (called after the lift) from ``clearance`` above,
     release and back off (``approach_joints``: the approach as first_reachable planned it from the current
@@ -194,7 +207,8 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
 
     The place pose is computed from where the block actually sits in the hand, so the block, not the tcp,
     lands on the target. Heights stay low: with J5 limited to +-70 deg the PIPER points straight down only
-    below about 8 cm.
+    below about 8 cm. Returns (as a generator's return value) False where the hand lost the block on the way
+    (it stops, opens and waits for the block to come to rest: the caller may try again from there), else True.
     """
     u = env.unwrapped
     pre = T_grasp.copy()
@@ -204,7 +218,8 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     lifts[1][:3, 3] += 0.04 * up
     path = approach_joints if approach_joints is not None else approach_path(env, T_grasp, pre, u._joint_target)
     if path is None:  # no single branch holds the approach: best effort, the episode fails visibly
-        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5), (lifts[0], CLOSED, 0)])
+        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5)])
+        lift = (lifts[0], CLOSED, 0)
     else:
         q_pre, q_grasp = path[0], path[-1]
         high = []
@@ -219,7 +234,9 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
                 lift = (T, CLOSED, 0, np.array(lift_path))
                 break
         yield from via_joints(env, high + [(pre, OPEN, 0, q_pre), (T_grasp, OPEN, SETTLE, np.array(path[1:])),
-                                           (T_grasp, CLOSED, 5, q_grasp), lift])
+                                           (T_grasp, CLOSED, 5, q_grasp)])
+    if not (yield from while_holding(u, block, via_joints(env, [lift]))):
+        return False
     in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
     upright = align_to(actor_matrix(block)[:3, :3], up)
     T_block = place_pose(env, [upright] if orient is None else orient(upright, in_hand), place_at(), in_hand,
@@ -227,29 +244,78 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     T_place = T_block @ np.linalg.inv(in_hand)
     above = T_place.copy()
     above[:3, 3] += clearance * up
-    yield from via_joints(env, [(above, CLOSED, 3)])
+    if not (yield from while_holding(u, block, via_joints(env, [(above, CLOSED, 3)]))):
+        return False
     # settled above the target: re-plan from the in-hand pose as it is now (the block may have turned in the
-    # fingers) and take out the arm's tracking error, so the block, not the tcp, lands where it should
+    # fingers) and take out the arm's tracking error, so the block, not the tcp, lands where it should. The
+    # descent is straight, on one branch, from ``clearance`` above (where a change of branch that the re-planned
+    # rotation may need swings the wrist clear of the target); where the IK does not reach the re-planned
+    # rotation, as much of its turn from the planned one as it reaches
     tcp = u.tcp_matrix()
-    T_place = T_block @ np.linalg.inv(np.linalg.inv(tcp) @ actor_matrix(block))
     lag = above[:3, 3] - tcp[:3, 3]
-    T_place[:3, 3] += lag - (lag @ up) * up
-    retreat = T_place.copy()
+    lag -= (lag @ up) * up
+    replanned = T_block @ np.linalg.inv(np.linalg.inv(tcp) @ actor_matrix(block))
+    waypoints = None
+    for share in (1.0, 2 / 3, 1 / 3, 0.0):  # of the re-planned rotation's turn from the planned one
+        T_down = replanned.copy()
+        T_down[:3, :3] = turn_towards(T_place[:3, :3], replanned[:3, :3], share)
+        T_down[:3, 3] += lag
+        over = T_down.copy()
+        over[:3, 3] += clearance * up
+        q_over, ok = solve_pose(env, over, u._joint_target)
+        down = solve_along(env, over, T_down, q_over) if ok else None
+        if down is not None:
+            waypoints = [(over, CLOSED, 0, q_over), (T_down, CLOSED, SETTLE, np.array(down))]
+            break
+    if waypoints is None:  # best effort: the episode fails visibly
+        waypoints = [(T_down, CLOSED, SETTLE)]
+    retreat = T_down.copy()
     retreat[:3, 3] += RETREAT * up
-    yield from via_joints(env, [(T_place, CLOSED, SETTLE), (T_place, OPEN, 4), (retreat, OPEN, 0)])
+    yield from via_joints(env, waypoints + [(T_down, OPEN, 4), (retreat, OPEN, 0)])
+    return True
+
+
+def while_holding(u, obj, actions, slip: float = 0.02):
+    """Yield from ``actions`` while ``obj`` moves with the hand; returns False (after opening the hand and waiting
+    for the object to come to rest) as soon as its centre has moved ``slip`` metres in the tcp frame from where
+    it was at the start (dropped, or never held), else True. (The fingers' contact forces flicker as a grasp
+    settles: the object's place in the hand is the steadier sign.)"""
+    def in_hand() -> np.ndarray:
+        return (np.linalg.inv(u.tcp_matrix()) @ np.r_[actor_matrix(obj)[:3, 3], 1.0])[:3]
+
+    start = in_hand()
+    for action in actions:
+        if np.linalg.norm(in_hand() - start) > slip:
+            T = u.tcp_matrix()
+            for _ in range(10):
+                yield pose_action(T, OPEN)
+                if float(obj.linear_velocity[0].norm()) < 0.01 and float(obj.angular_velocity[0].norm()) < 0.1:
+                    break
+            return False
+        yield action
+    return True
+
+
+PLACE_MARGIN_DEG = 10.0  # the IK must reach the place pose tilted this much about the closing axis, if it can
 
 
 def place_pose(env, rotations, position, in_hand, lift) -> np.ndarray:
-    """The object's pose at ``position`` in the first of ``rotations`` whose tool pose, and that pose raised by
-    ``lift``, the IK reaches (none: the first, and the episode fails visibly)."""
-    for R in rotations:
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = R, position
-        T_tool = T @ np.linalg.inv(in_hand)
-        above = T_tool.copy()
-        above[:3, 3] += lift
-        if reachable(env, T_tool, True) and reachable(env, above, True):
-            return T
+    """The object's pose at ``position`` in the first of ``rotations`` whose tool pose, that pose raised by
+    ``lift`` and, in a first pass, that pose tilted by PLACE_MARGIN_DEG either way about the closing axis the IK
+    reaches (room for the correction made above the target when the object has turned in the fingers); none:
+    the first, and the episode fails visibly."""
+    tilts = [np.eye(4), np.eye(4)]
+    for T, sign in zip(tilts, (1.0, -1.0)):
+        T[:3, :3] = rotation(np.array([0.0, 1.0, 0.0]), sign * math.radians(PLACE_MARGIN_DEG))
+    for margin in (tilts, []):
+        for R in rotations:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, position
+            T_tool = T @ np.linalg.inv(in_hand)
+            above = T_tool.copy()
+            above[:3, 3] += lift
+            if all(reachable(env, pose, True) for pose in [T_tool, above] + [T_tool @ t for t in margin]):
+                return T
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = rotations[0], position
     return T
@@ -258,34 +324,49 @@ def place_pose(env, rotations, position, in_hand, lift) -> np.ndarray:
 _SEEDS = np.random.default_rng(0).uniform([-1.5, 0.3, -2.5, -1.5, -1.2, -1.5], [1.5, 2.8, -0.3, 1.5, 1.2, 1.5], (8, 6))
 
 
+def _seeds(u, T_base: np.ndarray, reconfigure: bool) -> np.ndarray:
+    """IK starting points besides the current joints: the ready pose, a few fixed ones and, with
+    ``reconfigure``, the IK atlas's nearest to the base-frame pose (joints far from the current ones)."""
+    from envs.piper import READY_QPOS
+
+    return np.vstack([READY_QPOS, _SEEDS] + ([u.ik.nearby_seeds(T_base)] if reconfigure else []))
+
+
 def reachable(env, T_world: np.ndarray, reconfigure: bool = False) -> bool:
     """Whether the IK reaches a world-frame tcp pose (from the current joints or a few fixed seeds); with
     ``reconfigure``, also through joints far from the current ones (seeds from the IK's atlas; via_joints
     moves there in joint space)."""
-    from envs.piper import READY_QPOS
-
     u = env.unwrapped
     T = np.linalg.inv(u.base_pose.to_transformation_matrix()) @ T_world
-    seeds = np.vstack([READY_QPOS, _SEEDS] + ([u.ik.nearby_seeds(T)] if reconfigure else []))
-    result = u.ik.solve(T[None], u._joint_target, extra_seeds=seeds)
+    result = u.ik.solve(T[None], u._joint_target, extra_seeds=_seeds(u, T, reconfigure))
     return result.ok or (reconfigure and "jumps" in result.message)
 
 
-def grasp_frame(env, position, out_of_surface, closing_hint, up) -> tuple[np.ndarray, np.ndarray, list | None]:
+def grasp_frame(env, position, out_of_surface, closing, up) -> tuple[np.ndarray, np.ndarray, list | None]:
     """A reachable grasp pose and its approach direction (unit, pointing out of the surface).
 
-    The fingers close on the faces along ``closing_hint``; the approach starts along the surface normal and
-    leans towards straight down when that is out of reach (the PIPER's J5 stops at +-70 deg: near the table a
-    tool leaning outwards more than about 30 deg from vertical is reachable only with J4 near +-90 deg, which
-    tilts the closing axis). A block whose closing faces are not vertical slips out of a straight-down grasp,
-    so the lean stays partial (more blends, down to straight down, rescued 1 of 14 steep seeds).
+    The fingers close along ``closing`` (an axis of the object lying in the surface). The approach starts along
+    the surface normal and turns about the closing axis towards straight up, and past it by up to 15 deg, until
+    the arm reaches it: the fingers then still close on the same two faces. On a steep slope the normal leans
+    the tool far outwards, which the PIPER reaches near the table only with J4 near +-90 deg (J5 stops at
+    +-70 deg); turned about the closing axis the tool can point nearly straight down. Where the closing axis is
+    far from level that turn cannot reach up; then the approach blends towards up regardless and the closing
+    axis tilts off the faces (GRASP_BLENDS).
     Returns (T_grasp, approach, approach joints or None).
     """
-    n = np.asarray(out_of_surface, float)
-    approaches = [(1 - b) * np.asarray(up, float) + b * n for b in GRASP_BLENDS]
-    approaches = [a / np.linalg.norm(a) for a in approaches]
+    n = np.asarray(out_of_surface, float) / np.linalg.norm(out_of_surface)
+    c = np.asarray(closing, float) - (np.asarray(closing, float) @ n) * n
+    c /= np.linalg.norm(c)
+    along = np.cross(c, n)
+    along = along if along @ up >= 0 else -along
+    to_up = math.atan2(float(along @ up), float(n @ up))  # the turn that brings the approach nearest to up
+    turns = np.radians(np.r_[0:90:GRASP_TURN_STEP_DEG])
+    approaches = [math.cos(t) * n + math.sin(t) * along for t in turns[turns <= to_up + math.radians(15)]]
+    approaches.sort(key=lambda a: max(_angle(a @ up), GRASP_LEAN_DEG))  # stable: leans within the limit keep turn order
+    blends = [(1 - b) * np.asarray(up, float) + b * n for b in GRASP_BLENDS[1:]]
+    approaches += [a / np.linalg.norm(a) for a in blends]
     # none reachable: let the episode fail visibly, the IK reports how far off it is
-    return first_reachable(env, approaches, closing_hint, position) or (frame(-n, closing_hint, position), n, None)
+    return first_reachable(env, approaches, c, position) or (frame(-n, c, position), n, None)
 
 
 def approach_path(env, T_grasp: np.ndarray, pre: np.ndarray, q_near: np.ndarray) -> list[np.ndarray] | None:
@@ -324,6 +405,47 @@ def first_reachable(env, approaches, closing, position):
     return None
 
 
+ATTEMPTS = 3  # picks of one object: a grasp that lost it is tried again from where it came to rest
+
+
+def on_board(u, p_world: np.ndarray) -> bool:
+    """Whether a point (an object's centre) is over the inclined board and within 5 cm of its surface."""
+    from envs.tasks.common import SLOPE_HALF
+
+    p = (np.linalg.inv(u.base_pose.to_transformation_matrix()) @ np.r_[p_world, 1.0])[:3]
+    local = u.slope_R.T @ (p - u.slope_p)
+    return bool(np.all(np.abs(local[:2]) <= np.add(SLOPE_HALF[:2], 0.01)) and 0 < local[2] - SLOPE_HALF[2] < 0.05)
+
+
+FINGERTIP = 0.015  # m the fingertips reach past the tcp
+
+
+def lying_grasp(env, obj, half_extents, closable=(0, 1, 2)) -> tuple[np.ndarray, np.ndarray, list | None]:
+    """grasp_frame for a box-like object (``half_extents`` along its axes) where it lies now, on the board or on
+    the table: the approach out of its face nearest to the surface's normal, the fingers across the most level of
+    its ``closable`` axes in that face, the tcp high enough over the centre (at least 6 mm) that the fingertips
+    stay 3 mm clear of the surface."""
+    u = env.unwrapped
+    tilt = u.base_pose.to_transformation_matrix()
+    up = tilt[:3, 2]
+    pose = actor_matrix(obj)
+    surface = tilt[:3, :3] @ u.slope_R[:, 2] if on_board(u, pose[:3, 3]) else up
+    dots = pose[:3, :3].T @ surface
+    k = int(np.argmax(np.abs(dots)))
+    out = pose[:3, k] * np.sign(dots[k])
+    closing = closing_axis(pose[:3, :3], out, tilt, [j for j in closable if j != k])
+    above_centre = max(0.006, FINGERTIP + 0.003 - half_extents[k])
+    return grasp_frame(env, pose[:3, 3] + out * above_centre, out, closing, up)
+
+
+def closing_axis(R: np.ndarray, normal: np.ndarray, tilt: np.ndarray, axes=(0, 1, 2)) -> np.ndarray:
+    """The object's axis (of ``axes``) that lies in the surface and is nearest to the robot's y (the most level:
+    the approach can turn furthest towards up about it), signed along it."""
+    candidates = [R[:, k] for k in axes if abs(R[:, k] @ normal) < 0.7]
+    y = max(candidates, key=lambda a: abs(a @ tilt[:3, 1]))
+    return y if y @ tilt[:3, 1] >= 0 else -y
+
+
 def stack_blocks_expert(env) -> Iterator[np.ndarray]:
     """StackBlocks-v1: the red block from the slope to a free spot on the table, then the green one onto it."""
     from envs.tasks.stack_blocks import BLOCK
@@ -331,25 +453,17 @@ def stack_blocks_expert(env) -> Iterator[np.ndarray]:
     u = env.unwrapped
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]  # the table's normal
-    normal = tilt[:3, :3] @ u.slope_R[:, 2]  # out of the slope
     red, green = (np.linalg.inv(tilt) @ T for T in u.block_poses())
     side = 1.0 if red[1, 3] >= green[1, 3] else -1.0  # beside the red block's end: carrying it clears the green
     spot = (tilt @ np.array([0.22, 0.17 * side, BLOCK / 2 + 0.002, 1.0]))[:3]
     targets = [lambda: spot, lambda: u.block_poses()[0][:3, 3] + up * (BLOCK + 0.003)]
     for block, place_at in zip(u.blocks, targets):
-        pose = block.pose.to_transformation_matrix()[0].cpu().numpy()  # read when this pick starts
-        y_hint = pose[:3, 1] if abs(pose[:3, 1] @ normal) < 0.7 else pose[:3, 0]
-        y_hint = y_hint if y_hint @ tilt[:3, 1] >= 0 else -y_hint
-        T_grasp, approach, joints = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y_hint, up)  # tips clear of the board
-        yield from pick_and_place(env, block, T_grasp, approach, place_at, up, orient=faces_down(up), approach_joints=joints)
+        for _ in range(ATTEMPTS):
+            T_grasp, approach, joints = lying_grasp(env, block, [BLOCK / 2] * 3)  # planned where the block is when this pick starts
+            if (yield from pick_and_place(env, block, T_grasp, approach, place_at, up, orient=faces_down(up),
+                                          approach_joints=joints)):
+                break
     yield from hold(u.tcp_matrix(), OPEN, 5)
-
-
-def closing_axis(R: np.ndarray, normal: np.ndarray, tilt: np.ndarray) -> np.ndarray:
-    """The object's axis (of x, y) that lies in the surface and is nearest to the robot's y, signed along it."""
-    candidates = [R[:, k] for k in (0, 1, 2) if abs(R[:, k] @ normal) < 0.7]
-    y = max(candidates, key=lambda a: abs(a @ tilt[:3, 1]))
-    return y if y @ tilt[:3, 1] >= 0 else -y
 
 
 def storing_toys_expert(env) -> Iterator[np.ndarray]:
@@ -358,14 +472,13 @@ def storing_toys_expert(env) -> Iterator[np.ndarray]:
 
     u = env.unwrapped
     tilt = u.base_pose.to_transformation_matrix()
-    up, normal = tilt[:3, 2], tilt[:3, :3] @ u.slope_R[:, 2]
-    pose = actor_matrix(u.toy)
-    y = pose[:3, 1] if pose[:3, 1] @ tilt[:3, 1] >= 0 else -pose[:3, 1]  # across the body, clear of the head
-    # the fingertips reach 15 mm past the tcp: grasp above the body's centre, so they stay clear of the board
-    T_grasp, approach, joints = grasp_frame(env, pose[:3, 3] + normal * 0.006, normal, y, up)
+    up = tilt[:3, 2]
     bowl = (tilt @ np.r_[u.bowl_p, 1.0])[:3]
-    yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: bowl + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01),
-                              up, clearance=BOWL_H, orient=faces_down(up, axes=(2,)), approach_joints=joints)
+    for _ in range(ATTEMPTS):
+        T_grasp, approach, joints = lying_grasp(env, u.toy, TOY_BODY, closable=(1, 2))  # across the body, clear of the head
+        if (yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: bowl + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01),
+                                      up, clearance=BOWL_H, orient=faces_down(up, axes=(2,)), approach_joints=joints)):
+            break
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
@@ -438,11 +551,26 @@ BOTTLE_LEAN = math.radians(45)  # the tool leans this far from vertical towards 
 # pick (axis lying) and, as a consequence, at place (axis up): the PIPER cannot hold its tool level this low
 
 
+def leaning_pinch(u, B: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(approach, closing, position) of the pinch that stands the lying bottle (pose B) up: from above, the tool
+    leaning BOTTLE_LEAN towards the bottom, over the centre of mass (9 mm from the body's centre towards the
+    cap), so no torque turns the bottle in the fingers."""
+    axis = B[:3, 2]
+    approach = math.cos(BOTTLE_LEAN) * up - math.sin(BOTTLE_LEAN) * horizontal(-axis, up)  # out of it, up and back
+    closing = horizontal(np.cross(up, axis), up)
+    closing = closing if closing @ u.base_pose.to_transformation_matrix()[:3, 1] >= 0 else -closing
+    return approach, closing, (B @ np.r_[u.bottle.cmass_local_pose.p[0].numpy(), 1.0])[:3] + up * 0.006
+
+
+BOTTLE_SHIFTS = (0.0, 0.03, 0.06)  # m towards the robot the bottle may be moved for the leaning pinch to reach it
+
+
 def bottle_place_expert(env) -> Iterator[np.ndarray]:
     """BottlePlace-v1. The only grasp that can stand the bottle up within the PIPER's reach pinches the body from
-    above with the tool leaning towards the bottom, which must then point away from the robot. So: if it does
-    not, turn the lying bottle about the vertical first (a straight-down pinch, set down again); then the
-    leaning pinch, and set it down upright on the mat."""
+    above with the tool leaning towards the bottom (leaning_pinch), which must then point away from the robot,
+    and which the arm reaches only up to about 30 cm out. So: if the bottom does not point outwards, or the
+    pinch is out of reach where the bottle lies, first move the lying bottle (move_bottle); then the leaning
+    pinch, and set it down upright on the mat."""
     from envs.tasks.bottle_place import BODY_HALF, MAT_HALF
 
     u = env.unwrapped
@@ -451,31 +579,10 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
     B = actor_matrix(u.bottle)
     outward = horizontal(B[:3, 3] - tilt[:3, 3], up)
     turn = signed_angle(horizontal(-B[:3, 2], up), outward, up)  # to bring the bottom to point outward
-    if abs(turn) > math.radians(30):
-        centre = B[:3, 3]
-        closing = horizontal(np.cross(up, B[:3, 2]), up)
-        for sign in (1.0, -1.0):
-            T_grasp = frame(-up, sign * closing, centre + up * 0.007)  # fingertips clear of the table
-            lifted = T_grasp.copy()
-            lifted[:3, 3] += 0.03 * up
-            turned = about_up(lifted, up, turn, centre)
-            if reachable(env, T_grasp, True) and reachable(env, turned, True):
-                break
-        down = turned.copy()
-        down[:3, 3] -= 0.028 * up
-        pre = T_grasp.copy()
-        pre[:3, 3] += PRE_GRASP * up
-        away = down.copy()
-        away[:3, 3] += 0.06 * up  # straight up, clear of the bottle, before the arm turns into the next grasp
-        yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5),
-                                    (lifted, CLOSED, 0), (turned, CLOSED, 0), (down, CLOSED, SETTLE), (down, OPEN, 3), (away, OPEN, 0)])
+    if abs(turn) > math.radians(30) or not pinch_within_reach(env, B, up):
+        yield from move_bottle(env, B, turn, outward, up)
         B = actor_matrix(u.bottle)
-    axis = B[:3, 2]
-    bottom_dir = horizontal(-axis, up)
-    approach = math.cos(BOTTLE_LEAN) * up - math.sin(BOTTLE_LEAN) * bottom_dir  # out of the bottle, up and back
-    closing = horizontal(np.cross(up, axis), up)
-    closing = closing if closing @ tilt[:3, 1] >= 0 else -closing
-    centre = B[:3, 3] + up * 0.006  # at the centre: no torque to turn it
+    approach, closing, centre = leaning_pinch(u, B, up)
     T_grasp = (first_reachable(env, [approach], closing, centre) or (frame(-approach, closing, centre),))[0]
     mat = (tilt @ np.r_[u.mat_p, 1.0])[:3]
     target = mat + up * (2 * MAT_HALF[2] + BODY_HALF + 0.003)
@@ -487,6 +594,47 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
     yield from pick_and_place(env, u.bottle, T_grasp, approach, lambda: target, up, clearance=0.03, orient=stand_up,
                               reconfigure=True)
     yield from hold(u.tcp_matrix(), OPEN, 5)
+
+
+def pinch_within_reach(env, B: np.ndarray, up: np.ndarray) -> bool:
+    approach, closing, position = leaning_pinch(env.unwrapped, B, up)
+    return first_reachable(env, [approach], closing, position) is not None
+
+
+def move_bottle(env, B: np.ndarray, turn: float, outward: np.ndarray, up: np.ndarray) -> Iterator[np.ndarray]:
+    """Pinch the lying bottle (pose B) straight down at its body's centre, turn it by ``turn`` about the vertical
+    and draw it towards the robot by the least of BOTTLE_SHIFTS after which the leaning pinch is within reach
+    (none: not at all), and set it down again."""
+    centre = B[:3, 3]
+    closing = horizontal(np.cross(up, B[:3, 2]), up)
+    plans = []
+    for shift in BOTTLE_SHIFTS:
+        moved = B.copy()
+        moved[:3, :3] = rotation(up, turn) @ B[:3, :3]
+        moved[:3, 3] = centre - shift * outward
+        for sign in (1.0, -1.0):
+            T_grasp = frame(-up, sign * closing, centre + up * 0.007)  # fingertips clear of the table
+            lifted = T_grasp.copy()
+            lifted[:3, 3] += 0.03 * up
+            turned = about_up(lifted, up, turn, centre)
+            turned[:3, 3] -= shift * outward
+            plans.append((T_grasp, lifted, turned))
+            if reachable(env, T_grasp, True) and reachable(env, turned, True) and pinch_within_reach(env, moved, up):
+                break
+        else:
+            continue
+        break
+    else:  # none brings the pinch within reach: the turn alone, the episode fails visibly
+        plans = plans[:1]
+    T_grasp, lifted, turned = plans[-1]
+    down = turned.copy()
+    down[:3, 3] -= 0.028 * up
+    pre = T_grasp.copy()
+    pre[:3, 3] += PRE_GRASP * up
+    away = down.copy()
+    away[:3, 3] += 0.06 * up  # straight up, clear of the bottle, before the arm turns into the next grasp
+    yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5), (lifted, CLOSED, 0),
+                                (turned, CLOSED, 0), (down, CLOSED, SETTLE), (down, OPEN, 3), (away, OPEN, 0)])
 
 
 EXPERTS = {"StackBlocks-v1": stack_blocks_expert, "StoringToys-v1": storing_toys_expert, "BottlePlace-v1": bottle_place_expert,

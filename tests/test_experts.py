@@ -1,11 +1,17 @@
-"""The experts' orientation maths (pure numpy; the experts themselves run in test_collect and the benchmark)."""
+"""The experts' orientation maths (pure numpy) and their grasps of objects lying on the board or the table (one
+StackBlocks env; the whole experts run in test_collect and the benchmark)."""
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
-from envs.experts import _angle, align_axis, align_to, faces_down, frame, rotation
+import envs  # noqa: F401
+from envs.experts import (GRASP_LEAN_DEG, _angle, align_axis, align_to, faces_down, frame, lying_grasp, on_board, rotation,
+                          turn_towards)
+from envs.tasks.common import actor_matrix, rot_z, set_actor
+from envs.tasks.stack_blocks import BLOCK
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -49,3 +55,58 @@ def test_faces_down_turns_a_steep_grasp_back_towards_vertical():
     assert lean(options[0]) == pytest.approx(0, abs=1e-6)
     for R in options:
         assert np.max(np.abs(R.T @ UP)) == pytest.approx(1.0, abs=1e-9)  # one of its axes is vertical
+
+
+@pytest.fixture(scope="module")
+def blocks_env():
+    env = gym.make("StackBlocks-v1", obs_mode="state")
+    yield env
+    env.close()
+
+
+def test_a_steep_grasp_turns_about_the_closing_axis_towards_vertical(blocks_env):
+    """On a 60 deg board a block's normal would lean the tool 60 deg from vertical, at the edge of the PIPER's
+    reach: the grasp turns the approach about the closing axis instead, so the fingers still close on two
+    opposite faces of the block, with the tool leaning no more than GRASP_LEAN_DEG."""
+    env = blocks_env
+    for seed in range(3):
+        env.reset(seed=seed, options={"slope_deg": 60.0})
+        u = env.unwrapped
+        up = u.base_pose.to_transformation_matrix()[:3, 2]
+        block = actor_matrix(u.blocks[0])
+        assert on_board(u, block[:3, 3])
+        T, approach, joints = lying_grasp(env, u.blocks[0], [BLOCK / 2] * 3)
+        assert joints is not None
+        assert _angle(approach @ up) <= GRASP_LEAN_DEG + 1e-6
+        np.testing.assert_allclose(T[:3, 2], -approach, atol=1e-12)
+        assert max(abs(T[:3, 1] @ block[:3, j]) for j in (0, 1)) == pytest.approx(1.0, abs=1e-6)  # float32 poses
+        # the planned approach ends at the grasp: forward kinematics of its last joints
+        reached = u.base_pose.to_transformation_matrix() @ u.ik.forward(joints[-1])
+        np.testing.assert_allclose(reached[:3, 3], T[:3, 3], atol=2e-3)
+
+
+def test_a_block_on_the_table_is_grasped_from_straight_above(blocks_env):
+    env = blocks_env
+    env.reset(seed=0, options={"slope_deg": 50.0})
+    u = env.unwrapped
+    base = u.base_pose.to_transformation_matrix()
+    set_actor(u, u.blocks[0], [0.22, 0.15, BLOCK / 2 + 1e-3], rot_z(0.4))
+    T_hold = u.tcp_matrix()
+    for _ in range(5):
+        env.step(np.concatenate([T_hold[:3, 3], T_hold[:3, 0], T_hold[:3, 1], [0.035]]))
+    block = actor_matrix(u.blocks[0])
+    assert not on_board(u, block[:3, 3])
+    T, approach, joints = lying_grasp(env, u.blocks[0], [BLOCK / 2] * 3)
+    assert joints is not None and _angle(approach @ base[:3, 2]) < 1e-6
+    np.testing.assert_allclose(T[:3, 3], block[:3, 3] + 0.006 * base[:3, 2], atol=1e-6)  # float32 poses
+
+
+def test_turn_towards_goes_the_given_share_of_the_way():
+    A, B = random_rotations(2, 4)
+    for share in (0.0, 0.25, 0.5, 1.0):
+        R = turn_towards(A, B, share)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        whole = _angle((np.trace(B @ A.T) - 1) / 2)
+        assert _angle((np.trace(R @ A.T) - 1) / 2) == pytest.approx(share * whole, abs=1e-5)  # deg; acos near 1
+        assert _angle((np.trace(B @ R.T) - 1) / 2) == pytest.approx((1 - share) * whole, abs=1e-5)
+    np.testing.assert_allclose(turn_towards(A, B, 1.0), B, atol=1e-12)

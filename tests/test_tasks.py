@@ -126,3 +126,24 @@ def test_assembly_needs_both_pegs_in_their_own_slots():
         assert actor_matrix(u.pegs["cuboid"])[2, 3] > 0.025  # held up by the round slot's rim
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("task", ["StoringToys-v1", "StackBlocks-v1"])
+def test_objects_stay_put_on_the_steepest_board(task):
+    """The paper's slopes go up to 60 deg: whatever its spin, an object left alone stays where it was put on the
+    board (it neither slides nor tumbles off it), so the expert and the policy find it there."""
+    env = gym.make(task, obs_mode="state")
+    try:
+        for seed in range(6):  # six spins about the board's normal
+            env.reset(seed=seed, options={"slope_deg": 60.0})
+            u = env.unwrapped
+            assert math.isclose(math.degrees(u.slope_angle), 60.0)
+            objects = u.blocks if task == "StackBlocks-v1" else [u.toy]
+            start = [actor_matrix(o)[:3, 3] for o in objects]
+            hold_still(env, 20)
+            moved = [np.linalg.norm(actor_matrix(o)[:3, 3] - p) for o, p in zip(objects, start)]
+            assert max(moved) < 0.006, (seed, moved)
+        with pytest.raises(ValueError, match="slope_deg"):
+            env.reset(seed=0, options={"slope_deg": 90.0})
+    finally:
+        env.close()

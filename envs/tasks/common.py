@@ -10,7 +10,7 @@ import torch
 from mani_skill.utils.structs.pose import Pose
 
 #: rubber-like contact: objects stay put on a 60 deg board and in the PIPER's fingers
-GRIP = sapien.physx.PhysxMaterial(static_friction=2.0, dynamic_friction=1.5, restitution=0.0)
+GRIP = sapien.physx.PhysxMaterial(static_friction=2.0, dynamic_friction=2.0, restitution=0.0)
 SLOPE_HALF = (0.07, 0.09, 0.006)  # m, the inclined board
 LEDGE = (0.006, 0.02)  # m, half-thickness and height of the stop along the board's lower edge
 
@@ -49,6 +49,18 @@ def build_slope(scene, rgba, name: str = "slope"):
     b.add_box_visual(ledge_pose, half_size=ledge_half, material=material(rgba))
     b.initial_pose = sapien.Pose([0.3, 0, 0.1])
     return b.build_kinematic(name=name)
+
+
+def slope_angle(rng, options: dict | None) -> float:
+    """The board's angle (rad): 15-60 deg at random, or ``options["slope_deg"]`` given to reset (the draw is
+    made either way, so the rest of the episode is the same)."""
+    angle = math.radians(rng.uniform(15.0, 60.0))
+    if options and options.get("slope_deg") is not None:
+        deg = float(options["slope_deg"])
+        if not 0.0 <= deg <= 75.0:
+            raise ValueError(f"reset option 'slope_deg' must be within 0-75 deg, got {deg}")
+        angle = math.radians(deg)
+    return angle
 
 
 def place_slope(env, slope, angle: float, yaw: float, centre_xy) -> tuple[np.ndarray, np.ndarray]:

@@ -11,7 +11,7 @@ import sapien
 import torch
 from mani_skill.utils.registration import register_env
 
-from envs.tasks.common import GRIP, actor_matrix, against_stop, build_slope, material, place_slope, rot_z, set_actor
+from envs.tasks.common import GRIP, actor_matrix, against_stop, build_slope, material, place_slope, rot_z, set_actor, slope_angle
 from envs.twin import PiperTwinEnv
 
 BLOCK = 0.035  # m, edge of each cube (the PIPER opens 70 mm)
@@ -34,7 +34,7 @@ class StackBlocksEnv(PiperTwinEnv):
 
     def _initialize_objects(self, options):
         rng = self._episode_rng
-        self.slope_angle = math.radians(rng.uniform(15.0, 60.0))
+        self.slope_angle = slope_angle(rng, options)
         yaw = math.radians(rng.uniform(-15.0, 15.0))
         centre = np.array([0.33, 0.0]) + rng.uniform(-0.05, 0.05, 2)
         self.slope_R, self.slope_p = place_slope(self, self.slope, self.slope_angle, yaw, centre)

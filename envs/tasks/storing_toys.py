@@ -9,11 +9,14 @@ import sapien
 import torch
 from mani_skill.utils.registration import register_env
 
-from envs.tasks.common import GRIP, actor_matrix, against_stop, build_slope, material, place_slope, ring, rot_z, set_actor
+from envs.tasks.common import (GRIP, actor_matrix, against_stop, build_slope, material, place_slope, ring, rot_z,
+                               set_actor, slope_angle)
 from envs.twin import PiperTwinEnv
 
-TOY_BODY = (0.022, 0.014, 0.012)  # m, half-extents of the toy's body (the fingers close across its y)
-TOY_HEAD = 0.011  # m, radius of the head at the body's front (+x) end
+# m, half-extents of the toy's body (the fingers close across its y): low and wide, so that on a 60 deg board it
+# tips over no edge (it would tumble off a 49 deg board with a body as high as it is half wide)
+TOY_BODY = (0.022, 0.017, 0.008)
+TOY_HEAD = 0.008  # m, radius of the head at the body's front (+x) end, its underside 2 mm above the body's
 TOY_CLEAR_OF_STOP = 0.048  # m from the board's stop to the toy's centre
 BOWL_R, BOWL_WALL, BOWL_H, BOWL_FLOOR = 0.055, 0.006, 0.035, 0.004  # m: inner radius, wall, height, floor
 
@@ -28,7 +31,7 @@ class StoringToysEnv(PiperTwinEnv):
         b = self.scene.create_actor_builder()
         b.add_box_collision(half_size=TOY_BODY, material=GRIP, density=400)
         b.add_box_visual(half_size=TOY_BODY, material=material([0.95, 0.75, 0.1, 1]))
-        head = sapien.Pose([TOY_BODY[0] + TOY_HEAD * 0.6, 0, TOY_HEAD * 0.4])
+        head = sapien.Pose([TOY_BODY[0] + TOY_HEAD * 0.6, 0, 0.002])
         b.add_sphere_collision(head, radius=TOY_HEAD, material=GRIP, density=400)
         b.add_sphere_visual(head, radius=TOY_HEAD, material=material([0.9, 0.35, 0.1, 1]))
         b.initial_pose = sapien.Pose([0.3, 0, 0.3])
@@ -44,7 +47,7 @@ class StoringToysEnv(PiperTwinEnv):
 
     def _initialize_objects(self, options):
         rng = self._episode_rng
-        self.slope_angle = math.radians(rng.uniform(15.0, 60.0))
+        self.slope_angle = slope_angle(rng, options)
         yaw = math.radians(rng.uniform(-15.0, 15.0))
         side = 1.0 if rng.uniform() < 0.5 else -1.0  # slope on this side of the centre line, bowl on the other
         centre = np.array([0.33, 0.07 * side]) + rng.uniform(-0.05, 0.05, 2)
