@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import envs  # noqa: F401
+from envs.tasks import TASKS_REVISION
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 2  # seeds 2 and 3 are expert successes in collect's one-thread workers (slopes of 35 and 40 degrees);
@@ -56,6 +57,7 @@ def test_layout(dataset):
         data = f["data"]
         env_args = json.loads(data.attrs["env_args"])
         assert env_args["env_name"] == "StackBlocks-v1" and env_args["env_kwargs"]["control_freq"] == 10
+        assert env_args["tasks_revision"] == TASKS_REVISION  # which scenes the episodes come from
         seeds = [int(data[n].attrs["seed"]) for n in data]
         assert list(data) == ["demo_0", "demo_1"] and seeds == sorted(seeds) and seeds[0] >= SEED
         assert data.attrs["num_attempts"] == seeds[-1] - SEED + 1  # every seed up to the last kept one
@@ -95,7 +97,8 @@ def replay_succeeds(env_id, group) -> bool:
         env.close()
 
 
-@pytest.mark.parametrize("task,env_id,seed", [("storing_toys", "StoringToys-v1", 1), ("assembly", "Assembly-v1", 0)])
+@pytest.mark.parametrize("task,env_id,seed", [("storing_toys", "StoringToys-v1", 1), ("bottle_place", "BottlePlace-v1", 0),
+                                              ("assembly", "Assembly-v1", 0)])
 def test_other_tasks_collect_and_replay(tmp_path, task, env_id, seed):
     out = tmp_path / f"{task}.hdf5"
     res = collect(out, task=task, seed=seed)
