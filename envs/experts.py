@@ -2,7 +2,8 @@
 
 An expert is a generator of 10-D world-frame actions [position, rotation column 1, column 2, finger opening];
 ``run_expert`` steps the environment with them and reports success. Grasp poses follow the object: the
-approach axis (tcp z) goes into the surface the object lies on, the fingers close across it.
+approach axis (tcp z) goes into the object from above its surface, the fingers close across it. A pick that
+loses the object (``pick_and_place`` returns False) is tried again from where the object came to rest.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ def align_axis(R: np.ndarray, k: int, direction: np.ndarray) -> np.ndarray:
 
 GRASP_LEAN_DEG = 35.0  # a tool leaning further than this from vertical is reached, near the table, at the edge
 GRASP_TURN_STEP_DEG = 15.0  # the approach turns about the closing axis in these steps, from the surface normal
-GRASP_BLENDS = [1.0, 0.85, 0.7, 0.55]  # approach = (1 - b) * table normal + b * surface normal, tried in order
+GRASP_BLENDS = [0.85, 0.7, 0.55]  # last resorts: approach = (1 - b) * table normal + b * surface normal
 PRE_GRASP = 0.05  # m back along the approach before and after a grasp
 JOINT_SPEED = 0.05  # rad per 10 Hz step for the fastest joint near objects (0.5 rad/s; the firmware allows 3)
 TRANSIT_SPEED = 0.1  # rad per step between objects, the hand empty
@@ -345,13 +346,15 @@ def reachable(env, T_world: np.ndarray, reconfigure: bool = False) -> bool:
 def grasp_frame(env, position, out_of_surface, closing, up) -> tuple[np.ndarray, np.ndarray, list | None]:
     """A reachable grasp pose and its approach direction (unit, pointing out of the surface).
 
-    The fingers close along ``closing`` (an axis of the object lying in the surface). The approach starts along
-    the surface normal and turns about the closing axis towards straight up, and past it by up to 15 deg, until
-    the arm reaches it: the fingers then still close on the same two faces. On a steep slope the normal leans
-    the tool far outwards, which the PIPER reaches near the table only with J4 near +-90 deg (J5 stops at
-    +-70 deg); turned about the closing axis the tool can point nearly straight down. Where the closing axis is
-    far from level that turn cannot reach up; then the approach blends towards up regardless and the closing
-    axis tilts off the faces (GRASP_BLENDS).
+    The fingers close along ``closing`` (an axis of the object lying in the surface). The approach is the surface
+    normal turned about the closing axis towards straight up (and past it by up to 15 deg) in steps of
+    GRASP_TURN_STEP_DEG, so the fingers still close on the same two faces; the first the arm can follow is taken,
+    trying those leaning at most GRASP_LEAN_DEG from vertical first (from the normal on), then the rest by lean.
+    On a steep slope the normal leans the tool far outwards, which the PIPER reaches near the table only with J4
+    near +-90 deg (J5 stops at +-70 deg), trailing its targets by 2-3 cm and pushing the object; turned about
+    the closing axis the tool can point nearly straight down. Where the closing axis is far from level that turn
+    cannot reach up; last, the approach blends towards up regardless and the closing axis tilts off the faces
+    (GRASP_BLENDS).
     Returns (T_grasp, approach, approach joints or None).
     """
     n = np.asarray(out_of_surface, float) / np.linalg.norm(out_of_surface)
@@ -363,7 +366,7 @@ def grasp_frame(env, position, out_of_surface, closing, up) -> tuple[np.ndarray,
     turns = np.radians(np.r_[0:90:GRASP_TURN_STEP_DEG])
     approaches = [math.cos(t) * n + math.sin(t) * along for t in turns[turns <= to_up + math.radians(15)]]
     approaches.sort(key=lambda a: max(_angle(a @ up), GRASP_LEAN_DEG))  # stable: leans within the limit keep turn order
-    blends = [(1 - b) * np.asarray(up, float) + b * n for b in GRASP_BLENDS[1:]]
+    blends = [(1 - b) * np.asarray(up, float) + b * n for b in GRASP_BLENDS]
     approaches += [a / np.linalg.norm(a) for a in blends]
     # none reachable: let the episode fail visibly, the IK reports how far off it is
     return first_reachable(env, approaches, c, position) or (frame(-n, c, position), n, None)
