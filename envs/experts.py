@@ -423,11 +423,11 @@ def on_board(u, p_world: np.ndarray) -> bool:
 FINGERTIP = 0.015  # m the fingertips reach past the tcp
 
 
-def lying_grasp(env, obj, half_extents, closable=(0, 1, 2)) -> tuple[np.ndarray, np.ndarray, list | None]:
+def lying_grasp(env, obj, half_extents, closable=(0, 1, 2), middle=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, list | None]:
     """grasp_frame for a box-like object (``half_extents`` along its axes) where it lies now, on the board or on
     the table: the approach out of its face nearest to the surface's normal, the fingers across the most level of
     its ``closable`` axes in that face, the tcp high enough over the centre (at least 6 mm) that the fingertips
-    stay 3 mm clear of the surface."""
+    stay 3 mm clear of the surface; ``middle``: the object-frame point the fingers close around."""
     u = env.unwrapped
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]
@@ -438,7 +438,7 @@ def lying_grasp(env, obj, half_extents, closable=(0, 1, 2)) -> tuple[np.ndarray,
     out = pose[:3, k] * np.sign(dots[k])
     closing = closing_axis(pose[:3, :3], out, tilt, [j for j in closable if j != k])
     above_centre = max(0.006, FINGERTIP + 0.003 - half_extents[k])
-    return grasp_frame(env, pose[:3, 3] + out * above_centre, out, closing, up)
+    return grasp_frame(env, (pose @ np.r_[middle, 1.0])[:3] + out * above_centre, out, closing, up)
 
 
 def closing_axis(R: np.ndarray, normal: np.ndarray, tilt: np.ndarray, axes=(0, 1, 2)) -> np.ndarray:
@@ -469,6 +469,21 @@ def stack_blocks_expert(env) -> Iterator[np.ndarray]:
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
 
+def toy_grasp(env) -> tuple[np.ndarray, np.ndarray, list | None]:
+    """lying_grasp for the toy where it lies now: across its body, clear of the head; where that axis runs down a
+    steep board (no turn about it brings the tool within GRASP_LEAN_DEG of vertical), along the body instead,
+    from its back to the head's far side (57 mm), the fingers centred on that span."""
+    from envs.tasks.storing_toys import TOY_BODY, TOY_HEAD
+
+    u = env.unwrapped
+    up = u.base_pose.to_transformation_matrix()[:3, 2]
+    pose = actor_matrix(u.toy)
+    steep = on_board(u, pose[:3, 3]) and _angle(abs(pose[:3, 1] @ up)) < 90 - GRASP_LEAN_DEG
+    closable = (0,) if steep and abs(pose[:3, 0] @ up) < abs(pose[:3, 1] @ up) else (1, 2)
+    head_end = TOY_BODY[0] + 1.6 * TOY_HEAD  # the head's centre sits 0.6 of its radius past the body's front
+    return lying_grasp(env, u.toy, TOY_BODY, closable=closable, middle=((head_end - TOY_BODY[0]) / 2, 0.0, 0.0))
+
+
 def storing_toys_expert(env) -> Iterator[np.ndarray]:
     """StoringToys-v1: the toy from the slope into the bowl, let go just above the bowl's floor."""
     from envs.tasks.storing_toys import BOWL_FLOOR, BOWL_H, TOY_BODY
@@ -478,7 +493,7 @@ def storing_toys_expert(env) -> Iterator[np.ndarray]:
     up = tilt[:3, 2]
     bowl = (tilt @ np.r_[u.bowl_p, 1.0])[:3]
     for _ in range(ATTEMPTS):
-        T_grasp, approach, joints = lying_grasp(env, u.toy, TOY_BODY, closable=(1, 2))  # across the body, clear of the head
+        T_grasp, approach, joints = toy_grasp(env)
         if (yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: bowl + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01),
                                       up, clearance=BOWL_H, orient=faces_down(up, axes=(2,)), approach_joints=joints)):
             break

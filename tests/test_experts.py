@@ -110,3 +110,26 @@ def test_turn_towards_goes_the_given_share_of_the_way():
         assert _angle((np.trace(R @ A.T) - 1) / 2) == pytest.approx(share * whole, abs=1e-5)  # deg; acos near 1
         assert _angle((np.trace(B @ R.T) - 1) / 2) == pytest.approx((1 - share) * whole, abs=1e-5)
     np.testing.assert_allclose(turn_towards(A, B, 1.0), B, atol=1e-12)
+
+
+def test_the_toy_is_closed_on_along_its_body_where_across_runs_down_a_steep_board():
+    """Across the toy's body is the grasp; where that axis runs down a 60 deg board the tool would have to lean
+    60 deg, so the fingers close along the body (back to head) instead, the tool within GRASP_LEAN_DEG."""
+    from envs.experts import toy_grasp
+    from envs.tasks.common import against_stop
+    from envs.tasks.storing_toys import TOY_BODY, TOY_CLEAR_OF_STOP
+
+    env = gym.make("StoringToys-v1", obs_mode="state")
+    try:
+        for spin, axis in ((0.0, 1), (math.pi / 2, 0)):
+            env.reset(seed=0, options={"slope_deg": 60.0})
+            u = env.unwrapped
+            up = u.base_pose.to_transformation_matrix()[:3, 2]
+            p = against_stop(u.slope_R, u.slope_p, TOY_CLEAR_OF_STOP, TOY_BODY[2], 0.0)
+            set_actor(u, u.toy, p, u.slope_R @ rot_z(spin))
+            toy = actor_matrix(u.toy)
+            T, approach, joints = toy_grasp(env)
+            assert abs(T[:3, 1] @ toy[:3, axis]) == pytest.approx(1.0, abs=1e-6), spin
+            assert joints is not None and _angle(approach @ up) <= GRASP_LEAN_DEG + 1e-6
+    finally:
+        env.close()
