@@ -178,9 +178,10 @@ def _clear_path(u, q0: np.ndarray, q1: np.ndarray, depth: int = 0) -> list[np.nd
 def faces_down(up: np.ndarray, axes=(0, 1, 2), yaw_step_deg: float = 15.0):
     """orient() for pick_and_place: every rotation that sets the object on one of its faces (``axes`` of its frame,
     either sign, up) at every heading about up, ranked by the tool's lean from vertical plus half its turn from
-    where it is (degrees, smallest first; a turn that stands the tool up is worth making). A block held from a steep slope with a tool leaning as far as the arm
-    allowed is placed on the face that turns the tool back towards vertical (the face nearest to up would lean
-    it further, out of reach), at the heading that spares the wrist a long turn."""
+    where it is (degrees, smallest first; a turn that stands the tool up is worth making). A block held from a
+    steep slope with a tool leaning as far as the arm allowed is placed on the face that turns the tool back
+    towards vertical (the face nearest to up would lean it further, out of reach), at the heading that spares
+    the wrist a long turn."""
     def orient(R: np.ndarray, in_hand: np.ndarray) -> list[np.ndarray]:
         options = []
         for k in axes:
@@ -218,9 +219,9 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
     lifts[0][:3, 3] += 0.03 * np.asarray(approach) + 0.03 * up
     lifts[1][:3, 3] += 0.04 * up
     path = approach_joints if approach_joints is not None else approach_path(env, T_grasp, pre, u._joint_target)
+    lift = (lifts[0], CLOSED, 0)  # planned by via_joints, unless a straight path of joints is found below
     if path is None:  # no single branch holds the approach: best effort, the episode fails visibly
         yield from via_joints(env, [(pre, OPEN, 0), (T_grasp, OPEN, SETTLE), (T_grasp, CLOSED, 5)])
-        lift = (lifts[0], CLOSED, 0)
     else:
         q_pre, q_grasp = path[0], path[-1]
         high = []
@@ -228,7 +229,6 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
             q_high = q_pre.copy()
             q_high[1] = max(q_high[1] - 0.2, 0.0)  # the shoulder back: the tcp about 6 cm above pre
             high = [(u.base_pose.to_transformation_matrix() @ u.ik.forward(q_high), OPEN, 0, q_high)]
-        lift = (lifts[0], CLOSED, 0)
         for T in lifts:
             lift_path = solve_along(env, T_grasp, T, q_grasp)
             if lift_path is not None:
@@ -238,7 +238,7 @@ def pick_and_place(env, block, T_grasp, approach, place_at, up, clearance=0.025,
                                            (T_grasp, CLOSED, 5, q_grasp)])
     if not (yield from while_holding(u, block, via_joints(env, [lift]))):
         return False
-    in_hand = np.linalg.inv(u.tcp_matrix()) @ block.pose.to_transformation_matrix()[0].cpu().numpy()
+    in_hand = np.linalg.inv(u.tcp_matrix()) @ actor_matrix(block)
     upright = align_to(actor_matrix(block)[:3, :3], up)
     T_block = place_pose(env, [upright] if orient is None else orient(upright, in_hand), place_at(), in_hand,
                          clearance * up)
@@ -302,21 +302,26 @@ PLACE_MARGIN_DEG = 10.0  # the IK must reach the place pose tilted this much abo
 
 def place_pose(env, rotations, position, in_hand, lift) -> np.ndarray:
     """The object's pose at ``position`` in the first of ``rotations`` whose tool pose, that pose raised by
-    ``lift`` and, in a first pass, that pose tilted by PLACE_MARGIN_DEG either way about the closing axis the IK
-    reaches (room for the correction made above the target when the object has turned in the fingers); none:
-    the first, and the episode fails visibly."""
+    ``lift`` and that pose tilted by PLACE_MARGIN_DEG either way about the closing axis the IK reaches (room for
+    the correction made above the target when the object has turned in the fingers); else the first without
+    that room; else the first, and the episode fails visibly."""
     tilts = [np.eye(4), np.eye(4)]
     for T, sign in zip(tilts, (1.0, -1.0)):
         T[:3, :3] = rotation(np.array([0.0, 1.0, 0.0]), sign * math.radians(PLACE_MARGIN_DEG))
-    for margin in (tilts, []):
-        for R in rotations:
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = R, position
-            T_tool = T @ np.linalg.inv(in_hand)
-            above = T_tool.copy()
-            above[:3, 3] += lift
-            if all(reachable(env, pose, True) for pose in [T_tool, above] + [T_tool @ t for t in margin]):
-                return T
+    without_room = None
+    for R in rotations:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R, position
+        T_tool = T @ np.linalg.inv(in_hand)
+        above = T_tool.copy()
+        above[:3, 3] += lift
+        if not (reachable(env, T_tool, True) and reachable(env, above, True)):
+            continue
+        if all(reachable(env, T_tool @ t, True) for t in tilts):
+            return T
+        without_room = T if without_room is None else without_room
+    if without_room is not None:
+        return without_room
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = rotations[0], position
     return T
@@ -423,7 +428,8 @@ def on_board(u, p_world: np.ndarray) -> bool:
 FINGERTIP = 0.015  # m the fingertips reach past the tcp
 
 
-def lying_grasp(env, obj, half_extents, closable=(0, 1, 2), middle=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, list | None]:
+def lying_grasp(env, obj, half_extents, closable=(0, 1, 2),
+                middle=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, list | None]:
     """grasp_frame for a box-like object (``half_extents`` along its axes) where it lies now, on the board or on
     the table: the approach out of its face nearest to the surface's normal, the fingers across the most level of
     its ``closable`` axes in that face, the tcp high enough over the centre (at least 6 mm) that the fingertips
@@ -462,7 +468,7 @@ def stack_blocks_expert(env) -> Iterator[np.ndarray]:
     targets = [lambda: spot, lambda: u.block_poses()[0][:3, 3] + up * (BLOCK + 0.003)]
     for block, place_at in zip(u.blocks, targets):
         for _ in range(ATTEMPTS):
-            T_grasp, approach, joints = lying_grasp(env, block, [BLOCK / 2] * 3)  # planned where the block is when this pick starts
+            T_grasp, approach, joints = lying_grasp(env, block, [BLOCK / 2] * 3)  # where the block lies now
             if (yield from pick_and_place(env, block, T_grasp, approach, place_at, up, orient=faces_down(up),
                                           approach_joints=joints)):
                 break
@@ -476,9 +482,11 @@ def toy_grasp(env) -> tuple[np.ndarray, np.ndarray, list | None]:
     from envs.tasks.storing_toys import TOY_BODY, TOY_HEAD
 
     u = env.unwrapped
-    up = u.base_pose.to_transformation_matrix()[:3, 2]
+    tilt = u.base_pose.to_transformation_matrix()
+    up = tilt[:3, 2]
     pose = actor_matrix(u.toy)
-    steep = on_board(u, pose[:3, 3]) and _angle(abs(pose[:3, 1] @ up)) < 90 - GRASP_LEAN_DEG
+    flat_on_board = on_board(u, pose[:3, 3]) and abs(pose[:3, 2] @ (tilt[:3, :3] @ u.slope_R[:, 2])) > 0.7
+    steep = flat_on_board and _angle(abs(pose[:3, 1] @ up)) < 90 - GRASP_LEAN_DEG
     closable = (0,) if steep and abs(pose[:3, 0] @ up) < abs(pose[:3, 1] @ up) else (1, 2)
     head_end = TOY_BODY[0] + 1.6 * TOY_HEAD  # the head's centre sits 0.6 of its radius past the body's front
     return lying_grasp(env, u.toy, TOY_BODY, closable=closable, middle=((head_end - TOY_BODY[0]) / 2, 0.0, 0.0))
@@ -491,11 +499,11 @@ def storing_toys_expert(env) -> Iterator[np.ndarray]:
     u = env.unwrapped
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]
-    bowl = (tilt @ np.r_[u.bowl_p, 1.0])[:3]
+    target = (tilt @ np.r_[u.bowl_p, 1.0])[:3] + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01)  # let go above the floor
     for _ in range(ATTEMPTS):
         T_grasp, approach, joints = toy_grasp(env)
-        if (yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: bowl + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01),
-                                      up, clearance=BOWL_H, orient=faces_down(up, axes=(2,)), approach_joints=joints)):
+        if (yield from pick_and_place(env, u.toy, T_grasp, approach, lambda: target, up, clearance=BOWL_H,
+                                      orient=faces_down(up, axes=(2,)), approach_joints=joints)):
             break
     yield from hold(u.tcp_matrix(), OPEN, 5)
 
@@ -625,26 +633,28 @@ def move_bottle(env, B: np.ndarray, turn: float, outward: np.ndarray, up: np.nda
     (none: not at all), and set it down again."""
     centre = B[:3, 3]
     closing = horizontal(np.cross(up, B[:3, 2]), up)
-    plans = []
+
+    def plan(shift: float, sign: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        T_grasp = frame(-up, sign * closing, centre + up * 0.007)  # fingertips clear of the table
+        lifted = T_grasp.copy()
+        lifted[:3, 3] += 0.03 * up
+        turned = about_up(lifted, up, turn, centre)
+        turned[:3, 3] -= shift * outward
+        return T_grasp, lifted, turned
+
+    chosen = plan(0.0, 1.0)  # none brings the pinch within reach: the turn alone, the episode fails visibly
     for shift in BOTTLE_SHIFTS:
         moved = B.copy()
         moved[:3, :3] = rotation(up, turn) @ B[:3, :3]
         moved[:3, 3] = centre - shift * outward
-        for sign in (1.0, -1.0):
-            T_grasp = frame(-up, sign * closing, centre + up * 0.007)  # fingertips clear of the table
-            lifted = T_grasp.copy()
-            lifted[:3, 3] += 0.03 * up
-            turned = about_up(lifted, up, turn, centre)
-            turned[:3, 3] -= shift * outward
-            plans.append((T_grasp, lifted, turned))
-            if reachable(env, T_grasp, True) and reachable(env, turned, True) and pinch_within_reach(env, moved, up):
-                break
-        else:
+        if not pinch_within_reach(env, moved, up):
             continue
-        break
-    else:  # none brings the pinch within reach: the turn alone, the episode fails visibly
-        plans = plans[:1]
-    T_grasp, lifted, turned = plans[-1]
+        found = [p for p in (plan(shift, 1.0), plan(shift, -1.0))
+                 if reachable(env, p[0], True) and reachable(env, p[2], True)]
+        if found:
+            chosen = found[0]
+            break
+    T_grasp, lifted, turned = chosen
     down = turned.copy()
     down[:3, 3] -= 0.028 * up
     pre = T_grasp.copy()

@@ -11,7 +11,8 @@ import sapien
 import torch
 from mani_skill.utils.registration import register_env
 
-from envs.tasks.common import GRIP, actor_matrix, against_stop, build_slope, material, place_slope, rot_z, set_actor, slope_angle
+from envs.tasks.common import (GRIP, actor_matrix, against_stop, build_slope, material, place_slope, rot_z, set_actor,
+                               slope_angle)
 from envs.twin import PiperTwinEnv
 
 BLOCK = 0.035  # m, edge of each cube (the PIPER opens 70 mm)
