@@ -134,18 +134,36 @@ def test_cloud_without_colour_and_other_sizes():
     assert torch.allclose((cols[..., 0, :] * cols[..., 1, :]).sum(-1), torch.zeros(2, 8), atol=1e-5)
 
 
-def test_select_action_queues_one_chunk():
-    policy = tiny_policy(num_inference_steps=2)
-    obs = {k: v[:, 0] for k, v in observation().items()}
-    calls = []
-    original = policy.predict_action
-    policy.predict_action = lambda o, **kw: calls.append(o) or original(o, **kw)
-    actions = [policy.select_action(obs) for _ in range(9)]
-    assert all(a.shape == (2, 10) for a in actions)
-    assert len(calls) == 2  # 8 actions per chunk, so the 9th step predicts again
-    assert calls[0]["point_cloud"].shape[:2] == (2, 2)  # history padded with the first observation
-    policy.reset()
-    assert not policy._action_queue and not policy._obs_queue
+def test_select_action_plays_each_chunk_in_order_over_the_last_observations():
+    """predict_action replaced by known chunks: chunk k holds the step numbers 8k+1 .. 8k+8 (+100 for batch row 1);
+    each step's observation carries its step index t in robot0_eef_pos."""
+    policy = tiny_policy(n_obs_steps=3)
+    n = policy.config.n_action_steps
+    histories, chunks_so_far = [], []
+
+    def predict_action(obs):
+        histories.append(obs["robot0_eef_pos"][:, :, 0].tolist())  # (B, To): the step indices in the history
+        steps = torch.arange(1, n + 1) + n * (len(histories) - 1) + torch.tensor([[0], [100]])
+        return {"action": steps[..., None].expand(2, n, 10).float()}
+
+    policy.predict_action = predict_action
+    base = {k: v[:, 0] for k, v in observation().items()}
+
+    def select(t):
+        action = policy.select_action({**base, "robot0_eef_pos": torch.full((2, 3), float(t))})
+        chunks_so_far.append(len(histories))
+        return action
+
+    actions = [select(t) for t in range(20)]
+    for t, a in enumerate(actions):
+        assert torch.equal(a, torch.tensor([[t + 1.0], [t + 101.0]]).expand(2, 10)), (t, a)
+    assert chunks_so_far == [1] * n + [2] * n + [3] * 4  # a new chunk exactly after n_action_steps calls
+    # the last 3 observations, the first one repeated at the start, for both batch rows
+    assert histories == [[[0, 0, 0]] * 2, [[6, 7, 8]] * 2, [[14, 15, 16]] * 2]
+
+    policy.reset()  # mid-chunk: the 4 unused actions and the history are dropped
+    assert torch.equal(select(50), torch.tensor([[25.0], [125.0]]).expand(2, 10))
+    assert chunks_so_far[-1] == 4 and histories[-1] == [[50, 50, 50]] * 2
 
 
 @pytest.mark.parametrize("method", ["rectified_flow", "meanflow"])
