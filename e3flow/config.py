@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from e3flow.errors import checked_fields
 from e3flow.model.network import NetworkConfig
 
 METHODS = ("rectified_flow", "ddpm", "ddim", "meanflow", "alphaflow")
@@ -70,8 +71,4 @@ class E3FlowConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "E3FlowConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown E3FlowConfig field(s): {sorted(unknown)}")
-        return cls(**d)
+        return cls(**checked_fields(cls, d))

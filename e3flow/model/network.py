@@ -14,16 +14,26 @@ together changes nothing.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 
 import torch
 from torch import nn
 
+from e3flow.errors import checked_fields
 from e3flow.model.fusion import FUSION_MODES, Fusion
 from e3flow.model.image_encoder import ResNet18
 from e3flow.model.point_encoder import PointCloudEncoder
 from e3flow.model.proprio import ACTION_CHANNELS, PROPRIO_CHANNELS, proprio_to_irreps
 from e3flow.model.unet import SphericalTemporalUNet
+
+#: NetworkConfig.preset(name): overrides of the defaults
+PRESETS = {
+    "paper": {},  # the predecessor's sizes
+    # cpu: per-op overhead, not arithmetic, bounds small layers on 2 cores, so fewer points in the
+    # first (most numerous) level and two U-Net levels instead of three (RF-10 0.28 s -> 0.14 s).
+    "cpu": dict(encoder_channels=(8, 16, 16, 32, 32), encoder_points=(256, 128, 64, 32, 16),
+                visual_dim=32, radial_basis=32, image_width=16, image_dim=32, unet_down_dims=(32, 64), time_dim=32),
+}
 
 
 @dataclass
@@ -76,28 +86,16 @@ class NetworkConfig:
     @classmethod
     def preset(cls, name: str, **overrides) -> "NetworkConfig":
         """'paper': the predecessor's sizes; 'cpu': small enough for tests and training on 2 CPU cores."""
-        presets = {
-            "paper": {},
-            # cpu: per-op overhead, not arithmetic, bounds small layers on 2 cores, so fewer points in the
-            # first (most numerous) level and two U-Net levels instead of three (RF-10 0.28 s -> 0.14 s).
-            "cpu": dict(encoder_channels=(8, 16, 16, 32, 32), encoder_points=(256, 128, 64, 32, 16),
-                        visual_dim=32, radial_basis=32, image_width=16, image_dim=32,
-                        unet_down_dims=(32, 64), time_dim=32),
-        }
-        if name not in presets:
-            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
-        return cls(**{**presets[name], **overrides})
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
+        return cls(**{**PRESETS[name], **overrides})
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> "NetworkConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown NetworkConfig field(s): {sorted(unknown)}")
-        return cls(**d)
+        return cls(**checked_fields(cls, d))
 
 
 class E3FlowNetwork(nn.Module):
