@@ -20,6 +20,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
+from e3flow.errors import add_debug_argument, run_main  # noqa: E402  (after the path)
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -32,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", type=Path, help="camera config JSON for the real rig (deploy/cameras.py)")
     p.add_argument("--max-steps", type=int, default=300, help="policy steps (10 Hz) per episode")
     p.add_argument("--seed", type=int, default=100000, help="twin episode seed (default: %(default)s)")
+    add_debug_argument(p)
     return p
 
 
@@ -113,4 +116,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))
