@@ -1,5 +1,6 @@
-"""MimicGen path with real robosuite 1.4.1 + mujoco 2.3.2: a scripted Stack demo in MimicGen's raw layout,
-conversion to training data, absolute-action replay, and the evaluation runner."""
+"""MimicGen path with real robosuite 1.4.1 + mujoco 2.3.2: a scripted Stack demo in MimicGen's raw layout (the
+gripper turns and tilts on the way), conversion to training data, absolute-action replay to the recorded poses,
+and the evaluation runner replaying the converted actions to success."""
 
 import json
 import subprocess
@@ -10,17 +11,26 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from mimicgen_fixture import write_scripted_stack
+from test_policy import tiny_policy
+
+from e3flow import mimicgen as mg
+from e3flow.dataset import DemoDataset
 
 ROOT = Path(__file__).resolve().parents[1]
+SEED = 0  # the demo's, and the runner's episode seed: the runner then starts where the demo started
+
+
+def angle_deg(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Angles between unit quaternions (..., 4), in degrees."""
+    return np.degrees(2 * np.arccos(np.clip(np.abs((q1 * q2).sum(-1)), 0, 1)))
 
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    from e3flow import mimicgen as mg
-
     d = tmp_path_factory.mktemp("mimicgen")
     raw, out = d / "stack_raw.hdf5", d / "stack.hdf5"
-    assert mg.write_scripted_stack(raw, seeds=[0]) == 1
+    assert write_scripted_stack(raw, seeds=[SEED]) == 1
     res = subprocess.run([sys.executable, "-m", "e3flow", "mimicgen-convert", str(raw), str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -35,11 +45,11 @@ def test_raw_file_has_mimicgens_layout(files):
         g = f["data/demo_0"]
         T = g.attrs["num_samples"]
         assert g["actions"].shape == (T, 7) and g["states"].shape[0] == T and "<mujoco" in g.attrs["model_file"]
+        quat = g["obs/robot0_eef_quat"][:]
+        assert angle_deg(quat, quat[0]).max() > 40  # the demo rotates the gripper (turned 45, tilted 15 deg)
 
 
 def test_converted_file_is_training_data(files):
-    from e3flow.dataset import DemoDataset
-
     _, out = files
     with h5py.File(out) as f:
         g = f["data/demo_0"]
@@ -55,35 +65,34 @@ def test_converted_file_is_training_data(files):
 
 
 def test_absolute_actions_replay_to_the_recorded_poses(files):
-    from e3flow import mimicgen as mg
-
     raw, out = files
     with h5py.File(raw) as f:
         g = f["data/demo_0"]
-        states, model, eef = g["states"][:], g.attrs["model_file"], g["obs/robot0_eef_pos"][:]
+        states, model = g["states"][:], g.attrs["model_file"]
+        eef, quat = g["obs/robot0_eef_pos"][:], g["obs/robot0_eef_quat"][:]
         env_args = json.loads(f["data"].attrs["env_args"])
     with h5py.File(out) as f:
         actions = f["data/demo_0/actions"][:]
     env = mg.make_env(env_args, absolute=True, cameras=())
     mg.reset_to(env, model, states[0])
-    err = []
+    pos_err, rot_err = [], []
     for t, a in enumerate(actions):
         obs, *_ = env.step(mg.to_robosuite_action(a))
-        err.append(np.linalg.norm(obs["robot0_eef_pos"] - eef[t]))
-    print(f"absolute replay: eef error max {1000 * max(err):.2f} mm, mean {1000 * np.mean(err):.2f} mm")
-    assert max(err) < 0.005 and env._check_success()
+        pos_err.append(np.linalg.norm(obs["robot0_eef_pos"] - eef[t]))
+        rot_err.append(angle_deg(obs["robot0_eef_quat"], quat[t]))
+    print(f"absolute replay: eef error max {1000 * max(pos_err):.2f} mm, {max(rot_err):.2f} deg")
+    assert max(pos_err) < 0.005 and max(rot_err) < 0.5 and env._check_success()
 
 
-def test_runner_completes_a_short_episode(files):
-    from test_policy import tiny_policy
-
-    from e3flow.mimicgen import evaluate_robosuite
-
+def test_runner_replays_the_converted_actions_to_success(files):
+    """evaluate_robosuite with a policy whose chunks are the converted file's actions, 8 at a time."""
     _, out = files
     with h5py.File(out) as f:
         env_args = json.loads(f["data"].attrs["env_args"])
-    torch.manual_seed(0)
-    policy = tiny_policy(num_inference_steps=2).eval()
-    summary = evaluate_robosuite(policy, env_args, episodes=1, max_steps=4)
-    assert summary["episodes"] == 1 and summary["episodes_detail"][0]["steps"] == 4
-    assert summary["success_rate"] == 0.0
+        actions = torch.from_numpy(f["data/demo_0/actions"][:])
+    policy = tiny_policy()
+    chunks = iter(actions.split(policy.config.n_action_steps))
+    policy.predict_action = lambda obs: {"action": next(chunks)[None]}
+    summary = mg.evaluate_robosuite(policy, env_args, episodes=1, max_steps=len(actions), seed0=SEED)
+    print(f"runner replay: {summary['episodes_detail'][0]['steps']} of {len(actions)} steps")
+    assert summary["success_rate"] == 1.0
