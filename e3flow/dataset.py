@@ -9,6 +9,7 @@ To-1 .. To-1+Ta-1 of them), padded at the episode's ends by repeating the first 
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -18,6 +19,16 @@ import torch
 
 from e3flow.policy import OBS_KEYS
 
+
+@contextlib.contextmanager
+def read_hdf5(path: str | Path):
+    """``h5py.File(path, "r")`` whose OSErrors name the file (h5py's own, for a file that is not HDF5, is truncated
+    or has an unreadable chunk, do not)."""
+    try:
+        with h5py.File(path, "r") as f:
+            yield f
+    except OSError as e:
+        raise OSError(f"{path}: not a readable HDF5 file ({e})") from e
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -40,7 +51,7 @@ class DemoDataset(torch.utils.data.Dataset):
         self.augment, self.max_yaw, self.crop = augment, math.radians(max_yaw_deg), crop
         if not self.path.is_file():
             raise FileNotFoundError(f"no demonstration file at {self.path}")
-        with h5py.File(self.path, "r") as f:
+        with read_hdf5(self.path) as f:
             if "data" not in f:
                 raise KeyError(f"{self.path}: no 'data' group (not a robomimic-layout file)")
             names = self._split(f, split)
@@ -77,6 +88,11 @@ class DemoDataset(torch.utils.data.Dataset):
             if len(out[key]) != len(out["action"]):
                 raise ValueError(f"{self.path}: data/{name}/obs/{key} has {len(out[key])} steps, actions have "
                                  f"{len(out['action'])}")
+        for key, arr in out.items():  # once, at loading: a NaN in a demo would poison every step trained on it
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                step = int(np.nonzero(~np.isfinite(arr).reshape(len(arr), -1).all(1))[0][0])
+                where = "actions" if key == "action" else f"obs/{key}"
+                raise ValueError(f"{self.path}: data/{name}/{where} holds NaN or inf (first at step {step})")
         return out
 
     def __len__(self) -> int:

@@ -18,6 +18,7 @@ from collections import deque
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
@@ -28,6 +29,7 @@ from e3flow.model.proprio import action_to_irreps, irreps_to_action, quat_xyzw_t
 
 OBS_KEYS = ("point_cloud", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 ACTION_DIM = 10
+ACTION_PARTS = {"position": slice(0, 3), "rotation": slice(3, 9), "gripper": slice(9, 10)}
 
 
 class Normalizer(nn.Module):
@@ -182,10 +184,23 @@ class E3FlowPolicy(nn.Module):
             raise ValueError(f"noise must be (B, horizon, 10) = {(B, T, ACTION_DIM)}, got {tuple(noise.shape)}")
         x = self.method.sample(self._model(cond), noise, step_noise)
         pred = self.normalizer.unnormalize_action(x, center)
+        self._check_finite(pred)
         start = self.config.n_obs_steps - 1
         t2 = time.perf_counter()
         return {"action": pred[:, start: start + self.config.n_action_steps], "action_pred": pred,
                 "timing": {"encode_ms": 1e3 * (t1 - t0), "total_ms": 1e3 * (t2 - t0)}}
+
+    def _check_finite(self, pred: torch.Tensor) -> None:
+        """A non-finite action must never reach an arm: name the action parts, and the first non-finite
+        weight or normaliser entry if there is one (else the rotation columns came out degenerate)."""
+        ok = torch.isfinite(pred)
+        if ok.all():
+            return
+        parts = [name for name, cols in ACTION_PARTS.items() if not ok[..., cols].all()]
+        culprit = next((n for n, t in self.state_dict().items()
+                        if t.is_floating_point() and not torch.isfinite(t).all()), None)
+        cause = f"the policy's {culprit!r} holds NaN or inf" if culprit else "no weight is non-finite"
+        raise ValueError(f"predict_action: the predicted {', '.join(parts)} is NaN or inf ({cause})")
 
     def reset(self) -> None:
         """Clear the observation and action queues (call at every episode start)."""
@@ -224,8 +239,8 @@ class E3FlowPolicy(nn.Module):
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
         state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        _atomic_write(path / "model.safetensors", lambda f: save_file(state, f))
-        _atomic_write(path / "config.json", lambda f: Path(f).write_text(json.dumps(self.config.to_dict(), indent=2)))
+        atomic_write(path / "model.safetensors", lambda f: save_file(state, f))
+        atomic_write(path / "config.json", lambda f: Path(f).write_text(json.dumps(self.config.to_dict(), indent=2)))
 
     @classmethod
     def from_pretrained(cls, path: str | Path, map_location: str = "cpu") -> "E3FlowPolicy":
@@ -238,7 +253,10 @@ class E3FlowPolicy(nn.Module):
         except (json.JSONDecodeError, TypeError, ValueError) as e:
             raise ValueError(f"{path / 'config.json'}: {e}") from e
         policy = cls(config)
-        state = load_file(str(path / "model.safetensors"), device=map_location)
+        try:
+            state = load_file(str(path / "model.safetensors"), device=map_location)
+        except (SafetensorError, OSError) as e:
+            raise ValueError(f"{path / 'model.safetensors'}: not a readable safetensors file ({e})") from e
         own = policy.state_dict()
         missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
         if missing or unexpected:
@@ -252,7 +270,7 @@ class E3FlowPolicy(nn.Module):
         return policy.eval()
 
 
-def _atomic_write(target: Path, write) -> None:
+def atomic_write(target: Path, write) -> None:
     fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
     os.close(fd)
     try:
