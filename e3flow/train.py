@@ -13,24 +13,32 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import itertools
 import json
 import math
-import os
 import random
-import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from e3flow.config import E3FlowConfig
+from e3flow.config import METHODS, E3FlowConfig
 from e3flow.dataset import DemoDataset
-from e3flow.policy import E3FlowPolicy
+from e3flow.errors import UserError, checked_fields
+from e3flow.model.fusion import FUSION_MODES
+from e3flow.model.network import PRESETS
+from e3flow.policy import E3FlowPolicy, atomic_write
 
 #: task name (CLI, job, envs/collect.py) -> registered ManiSkill env id of the paper's four real-world tasks
 TASK_ENVS = {"storing_toys": "StoringToys-v1", "bottle_place": "BottlePlace-v1", "stack_blocks": "StackBlocks-v1",
              "assembly": "Assembly-v1"}
+#: the allowed values of TrainConfig's choice fields (also the CLI's choices)
+CHOICES = {"task": sorted(TASK_ENVS), "preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES}
+#: fields an existing run may change on resume: when to stop, checkpoint and evaluate, never what is trained
+#: (the method, sizes, data, batches, schedule or seed of the optimizer steps already taken)
+RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes")
 
 
 @dataclass
@@ -42,38 +50,69 @@ class TrainConfig:
     data: str = ""
     """Demonstration file (envs/collect.py or a converted MimicGen file)."""
     out: str = "runs/run"
-    """Run folder."""
+    """Run folder; an existing run resumes from its last checkpoint, with the same settings."""
     preset: str = "cpu"
     """Network preset: 'cpu' or 'paper'."""
     method: str = "rectified_flow"
+    """Generative method of the policy (E3FlowConfig.method)."""
     fusion: str = "fem"
+    """Image fusion of the policy (E3FlowConfig.fusion)."""
     n_demos: int | None = None
     """A seeded subset of the training demos (None: all)."""
     epochs: int = 100
+    """Passes over the training demos (also the length of the cosine schedule)."""
     batch_size: int = 64
+    """Samples per optimizer step."""
     lr: float = 1e-4
+    """Peak learning rate of AdamW."""
     betas: tuple[float, float] = (0.95, 0.999)
+    """AdamW betas."""
     weight_decay: float = 1e-6
+    """AdamW weight decay."""
     warmup_steps: int = 500
+    """Optimizer steps of linear learning-rate warm-up."""
     ema_decay: float = 0.95
     """Per-step EMA decay of the weights that are saved and evaluated (the paper's value)."""
     grad_clip: float = 1.0
+    """Largest gradient norm (clipped above it)."""
     seed: int = 0
+    """Seed of the weights, the demo subset, the batches and the noise."""
     checkpoint_every: int = 10
     """Epochs between checkpoints (and the last epoch)."""
     eval_every: int = 0
     """Epochs between evaluations in the twin (0: never); the best success rate is kept in checkpoints/best."""
     eval_episodes: int = 10
+    """Twin episodes per evaluation during training."""
     augment: bool = True
+    """Rotation augmentation about the gripper and a random crop of the wrist image."""
     max_steps: int | None = None
     """Stop after this many optimizer steps (tests, smoke runs); None: run all epochs."""
     max_minutes: float | None = None
     """Stop (with a checkpoint) once the run has trained this long in all, across resumes; None: no limit."""
 
     def __post_init__(self):
-        if self.task not in TASK_ENVS:
-            raise ValueError(f"TrainConfig.task must be one of {sorted(TASK_ENVS)}, got {self.task!r}")
         self.betas = tuple(self.betas)
+        for name, allowed in CHOICES.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"TrainConfig.{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
+        bounds = {"epochs": 1, "batch_size": 1, "checkpoint_every": 1, "eval_episodes": 1, "n_demos": 1,
+                  "max_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0}  # None: not set
+        for name, low in bounds.items():
+            if getattr(self, name) is not None and getattr(self, name) < low:
+                raise ValueError(f"TrainConfig.{name} must be >= {low}, got {getattr(self, name)!r}")
+        for name in ("lr", "grad_clip", "max_minutes"):
+            if getattr(self, name) is not None and not getattr(self, name) > 0:
+                raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay!r}")
+
+    @classmethod
+    def from_json(cls, path: Path) -> "TrainConfig":
+        """A saved train_config.json, every field checked against its type; errors name the file."""
+        try:
+            return cls(**checked_fields(cls, json.loads(Path(path).read_text())))
+        except ValueError as e:  # json.JSONDecodeError is one too
+            raise ValueError(f"{path}: {e}") from e
 
 
 class EMA:
@@ -117,25 +156,27 @@ def _set_rng_state(state: dict) -> None:
     random.setstate((3, tuple(state["python"]), None))
 
 
-def _atomic_torch_save(obj, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    os.close(fd)
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 class Trainer:
-    def __init__(self, cfg: TrainConfig):
+    """``Trainer(cfg).train()``. An existing run folder resumes, and only if ``cfg`` keeps its settings (all but
+    RESUMABLE); ``new_run=True`` moves an existing run aside (to OUT.old-1, OUT.old-2, ...) and starts afresh.
+    Nothing is written before the settings and the data have been checked."""
+
+    def __init__(self, cfg: TrainConfig, new_run: bool = False):
         self.cfg = cfg
         self.out = Path(cfg.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "train_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+        if not new_run:
+            self._check_settings()
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
         self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment)
         self.policy = E3FlowPolicy(E3FlowConfig.preset(cfg.preset, method=cfg.method, fusion=cfg.fusion))
         self.policy.normalizer.fit(**self.train_set.normalizer_stats())
+        if new_run:
+            self._move_old_run_aside()
+        self.out.mkdir(parents=True, exist_ok=True)
+        atomic_write(self.out / "train_config.json",
+                     lambda f: Path(f).write_text(json.dumps(dataclasses.asdict(cfg), indent=2)))
         self.steps_per_epoch = math.ceil(len(self.train_set) / cfg.batch_size)
         total = cfg.epochs * self.steps_per_epoch
         self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, betas=cfg.betas,
@@ -143,10 +184,32 @@ class Trainer:
         self.scheduler = cosine_with_warmup(self.optimizer, cfg.warmup_steps, total)
         self.ema = EMA(self.policy, cfg.ema_decay)
         self.step, self.epoch, self.best = 0, 0, -1.0
+        self.epoch_step = 0  # batches done in the current epoch: a run stopped inside an epoch resumes there
         self.train_seconds = 0.0  # wall time spent training, over every call (the max_minutes budget)
         self._resume()
 
     # ---- checkpoints -------------------------------------------------------------------------------------
+    def _check_settings(self) -> None:
+        """An existing run resumes only with its own settings: a changed one is an error naming it."""
+        saved_file = self.out / "train_config.json"
+        if not saved_file.is_file():
+            return
+        saved = TrainConfig.from_json(saved_file)
+        changed = [f"{f.name} {getattr(saved, f.name)!r} -> {getattr(self.cfg, f.name)!r}"
+                   for f in dataclasses.fields(TrainConfig)
+                   if f.name not in RESUMABLE and getattr(saved, f.name) != getattr(self.cfg, f.name)]
+        if changed:
+            raise UserError(f"{saved_file}: the run was started with other settings ({', '.join(changed)}); "
+                            f"re-run with its settings to resume, or start a new run (e3flow train --new-run)")
+
+    def _move_old_run_aside(self) -> None:
+        if not (self.out / "train_config.json").is_file():
+            return
+        aside = next(p for p in (self.out.with_name(f"{self.out.name}.old-{i}") for i in itertools.count(1))
+                     if not p.exists())
+        self.out.rename(aside)
+        print(f"new run: the previous run in {self.out} was moved to {aside}")
+
     def _resume(self) -> None:
         state_file = self.out / "checkpoints" / "last" / "training_state.pt"
         if not state_file.is_file():
@@ -157,6 +220,7 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.epoch, self.best = int(state["step"]), int(state["epoch"]), float(state["best"])
+        self.epoch_step = int(state.get("epoch_step", 0))
         self.train_seconds = float(state.get("train_seconds", 0.0))
         _set_rng_state(state["rng"])
         print(f"resumed from {state_file} at epoch {self.epoch}, step {self.step}")
@@ -165,11 +229,11 @@ class Trainer:
         folder = self.out / "checkpoints" / name
         self.ema.model.save_pretrained(folder)
         if name == "last":
-            _atomic_torch_save({"model": self.policy.state_dict(), "ema": self.ema.model.state_dict(),
-                                "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
-                                "step": self.step, "epoch": self.epoch, "best": self.best, "rng": _rng_state(),
-                                "train_seconds": self.train_seconds},
-                               folder / "training_state.pt")
+            state = {"model": self.policy.state_dict(), "ema": self.ema.model.state_dict(),
+                     "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                     "step": self.step, "epoch": self.epoch, "epoch_step": self.epoch_step, "best": self.best,
+                     "rng": _rng_state(), "train_seconds": self.train_seconds}
+            atomic_write(folder / "training_state.pt", lambda f: torch.save(state, f))
 
     def log(self, record: dict) -> None:
         with open(self.out / "log.jsonl", "a") as f:
@@ -192,31 +256,36 @@ class Trainer:
     def train(self) -> dict:
         from tqdm import tqdm
 
-        import time
-
         cfg = self.cfg
         t_start, seconds_before = time.monotonic(), self.train_seconds
         if cfg.max_minutes is not None and seconds_before > 60 * cfg.max_minutes:
             print(f"the run has trained {seconds_before / 60:.1f} min of its {cfg.max_minutes} min budget: done")
-            return {"epoch": self.epoch, "step": self.step, "best_success": self.best}
-        loader_gen = torch.Generator().manual_seed(cfg.seed + self.epoch)
+            return self.progress()
+        if cfg.max_steps is not None and self.step >= cfg.max_steps:
+            print(f"the run has taken {self.step} of its max_steps = {cfg.max_steps} steps: done")
+            return self.progress()
+        loader_gen = torch.Generator()
         bar = tqdm(total=cfg.epochs * self.steps_per_epoch, initial=self.step, desc="train", unit="step")
         done = False
         while self.epoch < cfg.epochs and not done:
+            # the epoch's batches depend on the seed and the epoch only, so a resumed epoch skips the ones done
             loader = torch.utils.data.DataLoader(self.train_set, batch_size=cfg.batch_size, shuffle=True,
                                                  generator=loader_gen.manual_seed(cfg.seed + self.epoch),
                                                  drop_last=len(self.train_set) > cfg.batch_size)
             self.policy.train()
             losses = []
-            for batch in loader:
+            for batch in itertools.islice(loader, self.epoch_step, None):
                 loss, info = self.policy(batch)
+                self._check_finite("loss", info["loss"])
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip))
+                self._check_finite("gradient norm", grad_norm)
                 self.optimizer.step()
                 self.scheduler.step()
                 self.ema.update(self.policy)
                 self.step += 1
+                self.epoch_step += 1
                 losses.append(info["loss"])
                 self.tensorboard.add_scalar("train/loss", info["loss"], self.step)
                 self.tensorboard.add_scalar("train/grad_norm", grad_norm, self.step)
@@ -228,10 +297,12 @@ class Trainer:
                 if (cfg.max_steps is not None and self.step >= cfg.max_steps) or out_of_time:
                     done = True
                     break
-            self.epoch += 1
+            finished = self.epoch_step >= len(loader)  # else stopped inside the epoch
+            if finished:
+                self.epoch, self.epoch_step = self.epoch + 1, 0
             record = {"epoch": self.epoch, "step": self.step, "loss": float(np.mean(losses)),
                       "lr": self.scheduler.get_last_lr()[0]}
-            if cfg.eval_every and self.epoch % cfg.eval_every == 0:
+            if finished and cfg.eval_every and self.epoch % cfg.eval_every == 0:
                 from e3flow.evaluate import evaluate
 
                 summary = evaluate(self.ema.model, TASK_ENVS[cfg.task], cfg.eval_episodes, record=0)
@@ -240,9 +311,19 @@ class Trainer:
                     self.best = summary["success_rate"]
                     self.save("best")
             self.log(record)
-            if self.epoch % cfg.checkpoint_every == 0 or self.epoch >= cfg.epochs or done:
+            if done or (finished and (self.epoch % cfg.checkpoint_every == 0 or self.epoch >= cfg.epochs)):
                 self.save("last")
         bar.close()
         self.tensorboard.close()
         self._tensorboard = None
+        return self.progress()
+
+    def progress(self) -> dict:
         return {"epoch": self.epoch, "step": self.step, "best_success": self.best}
+
+    def _check_finite(self, what: str, value: float) -> None:
+        """Stop before a non-finite value reaches the weights: no optimizer step, no checkpoint from this state."""
+        if not math.isfinite(value):
+            self.tensorboard.close()
+            raise UserError(f"{self.out}: non-finite {what} ({value}) at step {self.step + 1} (epoch {self.epoch}); "
+                            f"training stopped, no checkpoint written from this state (lower --lr, check the data)")

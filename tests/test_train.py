@@ -69,34 +69,50 @@ def test_augmentation_rotates_everything_about_the_gripper(tmp_path):
     assert not torch.allclose(a["action"][:, :3], plain["action"][:, :3])
 
 
+def tensorboard_events(run: Path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    return EventAccumulator(str(run / "tensorboard")).Reload()
+
+
+def step_losses(run: Path) -> list[float]:
+    return [e.value for e in tensorboard_events(run).Scalars("train/loss")]
+
+
 def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     torch.set_num_threads(1)
     data = make_file(tmp_path / "d.hdf5")
-    cfg = dict(data=str(data), out=str(tmp_path / "run"), batch_size=8, lr=1e-3, warmup_steps=1, epochs=50,
-               fusion="none", augment=False, checkpoint_every=1)
-    trainer = Trainer(TrainConfig(**cfg, max_steps=3))
-    batch = next(iter(torch.utils.data.DataLoader(trainer.train_set, batch_size=16)))
+    cfg = dict(data=str(data), batch_size=8, lr=1e-3, warmup_steps=1, epochs=50, fusion="none", augment=False,
+               checkpoint_every=1)
+    straight = Trainer(TrainConfig(**cfg, out=str(tmp_path / "straight"), max_steps=12))
+    with torch.random.fork_rng():  # the probe leaves the training's random stream alone
+        batch = next(iter(torch.utils.data.DataLoader(straight.train_set, batch_size=16)))
 
     def fixed_loss(policy):
-        torch.manual_seed(0)
-        with torch.no_grad():
+        with torch.random.fork_rng(), torch.no_grad():
+            torch.manual_seed(0)
             return policy(batch)[0].item()
 
-    before = fixed_loss(trainer.policy)
-    trainer.train()
+    before = fixed_loss(straight.policy)
+    straight.train()
+    run = tmp_path / "run"
+    Trainer(TrainConfig(**cfg, out=str(run), max_steps=3)).train()  # stops inside the first epoch (5 batches)
     rng_saved = torch.get_rng_state()
-    resumed = Trainer(TrainConfig(**cfg, max_steps=12))
+    resumed = Trainer(TrainConfig(**cfg, out=str(run), max_steps=12))
     assert resumed.step == 3 and torch.equal(torch.get_rng_state(), rng_saved)  # same step, same RNG
     resumed.train()
     assert resumed.step == 12
+    # 3 + 9 steps are the 12 straight ones: every loss, the raw and the EMA weights
+    np.testing.assert_allclose(step_losses(run), step_losses(tmp_path / "straight"), rtol=1e-6)
+    for a, b in ((straight.policy, resumed.policy), (straight.ema.model, resumed.ema.model)):
+        for (name, x), y in zip(a.state_dict().items(), b.state_dict().values()):
+            torch.testing.assert_close(y, x, rtol=1e-6, atol=1e-7, msg=lambda m: f"{name}: {m}")
     after = fixed_loss(resumed.policy)
     print(f"loss on a fixed batch: {before:.3f} -> {after:.3f}")
     assert after < 0.8 * before
-    lines = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
-    assert lines[-1]["step"] == 12 and (tmp_path / "run" / "checkpoints" / "last" / "model.safetensors").is_file()
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(tmp_path / "run" / "tensorboard")).Reload()
+    lines = [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+    assert lines[-1]["step"] == 12 and (run / "checkpoints" / "last" / "model.safetensors").is_file()
+    events = tensorboard_events(run)
     steps = [e.step for e in events.Scalars("train/loss")]
     assert steps == list(range(1, 13))  # both runs, each step once, across the resume
     assert {"train/grad_norm", "train/lr", "epoch/loss"} <= set(events.Tags()["scalars"])
