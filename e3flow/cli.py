@@ -6,10 +6,17 @@ Subcommands register themselves in :data:`COMMANDS`; ``e3flow --help`` lists the
 from __future__ import annotations
 
 import argparse
+import ast
+import dataclasses
+import inspect
 import sys
+import textwrap
+import types
+import typing
 from typing import Callable
 
 from e3flow import __version__
+from e3flow.errors import UserError, add_debug_argument, run_main
 
 #: name -> (help line, function that adds its arguments, function that runs it and returns an exit code)
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {}
@@ -34,39 +41,56 @@ def _doctor(args: argparse.Namespace) -> int:
     return run_doctor(args.out)
 
 
+def field_docs(cls) -> dict[str, str]:
+    """The docstring under each field of the dataclass ``cls`` (its one definition of the field's meaning)."""
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    return {a.target.id: b.value.value for a, b in zip(body, body[1:])
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant)
+            and isinstance(b.value.value, str)}
+
+
+def add_dataclass_arguments(p: argparse.ArgumentParser, cls, required=(), choices: dict | None = None) -> None:
+    """One ``--field-name`` option per field of ``cls``: its type, default and docstring as help."""
+    hints, docs, choices = typing.get_type_hints(cls), field_docs(cls), choices or {}
+    for f in dataclasses.fields(cls):
+        hint = hints[f.name]
+        if typing.get_origin(hint) in (typing.Union, types.UnionType):  # X | None: an X, or left out
+            hint = next(t for t in typing.get_args(hint) if t is not type(None))
+        kw = {"help": docs.get(f.name, "").replace("%", "%%")}
+        if hint is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(hint) is tuple:
+            item_types = typing.get_args(hint)
+            kw.update(type=item_types[0], nargs="+" if item_types[-1] is Ellipsis else len(item_types))
+        else:
+            kw["type"] = hint
+        if f.name in choices:
+            kw["choices"] = choices[f.name]
+        if f.name in required:
+            kw["required"] = True
+        else:
+            kw.update(default=f.default, help=kw["help"] + " (default: %(default)s)")
+        p.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, **kw)
+
+
 def _train_arguments(p: argparse.ArgumentParser) -> None:
-    from e3flow.train import TASK_ENVS
+    from e3flow.train import CHOICES, TrainConfig
 
-    p.add_argument("--task", required=True, choices=sorted(TASK_ENVS))
-    p.add_argument("--data", required=True, help="demonstration .hdf5 (envs/collect.py layout)")
-    p.add_argument("--preset", default="cpu", choices=["cpu", "paper"])
-    p.add_argument("--out", required=True, help="run folder; an existing run resumes from its last checkpoint")
-    p.add_argument("--epochs", type=int, default=100)
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--n-demos", type=int, default=None)
-    p.add_argument("--method", default="rectified_flow")
-    p.add_argument("--fusion", default="fem", choices=["fem", "cat", "none"])
-    p.add_argument("--eval-every", type=int, default=0, help="epochs between twin evaluations (0: never)")
-    p.add_argument("--eval-episodes", type=int, default=10)
-    p.add_argument("--checkpoint-every", type=int, default=10)
-    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimizer steps")
-    p.add_argument("--max-minutes", type=float, default=None, help="the run's total training time, across resumes")
-    p.add_argument("--seed", type=int, default=0)
+    add_dataclass_arguments(p, TrainConfig, required=("task", "data", "out"), choices=CHOICES)
+    p.add_argument("--new-run", action="store_true",
+                   help="start afresh where --out holds a run with other settings (the old run is moved to OUT.old-N)")
 
 
-@command("train", "train E3Flow on a demonstration file (resumes an interrupted run)", _train_arguments)
+@command("train", "train E3Flow on a demonstration file (resumes an interrupted run with the same settings)",
+         _train_arguments)
 def _train(args: argparse.Namespace) -> int:
     import torch
 
     from e3flow.train import TrainConfig, Trainer
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    cfg = TrainConfig(task=args.task, data=args.data, preset=args.preset, out=args.out, epochs=args.epochs,
-                      batch_size=args.batch_size, n_demos=args.n_demos, method=args.method, fusion=args.fusion,
-                      eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-                      checkpoint_every=args.checkpoint_every, max_steps=args.max_steps,
-                      max_minutes=args.max_minutes, seed=args.seed)
-    print(Trainer(cfg).train())
+    cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
+    print(Trainer(cfg, new_run=args.new_run).train())
     return 0
 
 
@@ -88,7 +112,7 @@ def _eval(args: argparse.Namespace) -> int:
 
     from e3flow.evaluate import evaluate
     from e3flow.policy import E3FlowPolicy
-    from e3flow.train import TASK_ENVS
+    from e3flow.train import TASK_ENVS, TrainConfig
 
     run = Path(args.checkpoint)
     folder = checkpoint_folder(run)
@@ -96,8 +120,8 @@ def _eval(args: argparse.Namespace) -> int:
     if task is None:
         cfg_file = run / "train_config.json"
         if not cfg_file.is_file():
-            raise SystemExit(f"--checkpoint {run}: no train_config.json, so pass --task")
-        task = json.loads(cfg_file.read_text())["task"]
+            raise UserError(f"--checkpoint {run}: no train_config.json, so pass --task")
+        task = TrainConfig.from_json(cfg_file).task
     policy = E3FlowPolicy.from_pretrained(folder)
     out = Path(args.out) if args.out else run / "eval"
     summary = evaluate(policy, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
@@ -114,7 +138,7 @@ def checkpoint_folder(run) -> "Path":
     folder = next((f for f in (run / "checkpoints" / "best", run / "checkpoints" / "last", run)
                    if (f / "config.json").is_file()), None)
     if folder is None:
-        raise SystemExit(f"--checkpoint {run}: no config.json in it or in its checkpoints/best or checkpoints/last")
+        raise UserError(f"--checkpoint {run}: no config.json in it or in its checkpoints/best or checkpoints/last")
     return folder
 
 
@@ -171,12 +195,11 @@ def _mimicgen_eval_arguments(p: argparse.ArgumentParser) -> None:
 def _mimicgen_eval(args: argparse.Namespace) -> int:
     import json
 
-    import h5py
-
+    from e3flow.dataset import read_hdf5
     from e3flow.mimicgen import evaluate_robosuite
     from e3flow.policy import E3FlowPolicy
 
-    with h5py.File(args.data) as f:
+    with read_hdf5(args.data) as f:
         env_args = json.loads(f["data"].attrs["env_args"])
     policy = E3FlowPolicy.from_pretrained(checkpoint_folder(args.checkpoint)).eval()
     summary = evaluate_robosuite(policy, env_args, args.episodes, tuple(env_args.get("cameras", ["agentview"])),
@@ -188,19 +211,27 @@ def _mimicgen_eval(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="e3flow", description="E3Flow policy, PIPER twin and deployment tools.")
     parser.add_argument("--version", action="version", version=f"e3flow {__version__}")
+    add_debug_argument(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (help, add_arguments, _) in COMMANDS.items():
-        add_arguments(sub.add_parser(name, help=help, description=help))
+        sub_parser = sub.add_parser(name, help=help, description=help)
+        add_arguments(sub_parser)
+        add_debug_argument(sub_parser)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
     return COMMANDS[args.command][2](args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``e3flow`` command: expected errors are one line (``--debug``: the traceback)."""
+    return run_main(_main, argv)
 
 
 if __name__ == "__main__":
