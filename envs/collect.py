@@ -5,7 +5,8 @@
 Episodes run from seeds S, S+1, ...; only successful ones are kept, the first ``--num-demos`` in seed order, so
 the file does not depend on ``--workers``. Each finished episode is saved at once under ``OUT.parts/``; an
 interrupted run continues from there when re-run with the same arguments, and OUT itself appears only when
-complete (written to a temporary file, then renamed).
+complete (written to a temporary file, then renamed). An existing OUT is never replaced without ``--overwrite``;
+``OUT.lock`` (the pid of the run) stops a second run on the same OUT.
 
 Layout: ``data`` attrs env_args (JSON), total, num_attempts; ``data/demo_i`` attrs seed, num_samples;
 ``data/demo_i/actions`` (T, 10) float32; ``data/demo_i/obs/{point_cloud (T, 1024, 6) float32,
@@ -16,6 +17,7 @@ robot0_gripper_qpos (T, 2)}``; ``mask/train``, ``mask/valid`` (names of demos).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import multiprocessing as mp
@@ -27,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from e3flow.errors import UserError, add_debug_argument, run_main
 from e3flow.policy import OBS_KEYS  # the policy's observation keys are the file's obs datasets
 from e3flow.train import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id
 from envs.tasks import TASKS_REVISION
@@ -43,21 +46,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="first episode seed (default: %(default)s)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default: %(default)s)")
     p.add_argument("--tilt-deg", type=float, default=0.0, help="tilt the table about y (default: %(default)s)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing OUT (the old file stays until the new one is complete)")
+    add_debug_argument(p)
     return p
 
 
 def check_output_path(path: Path) -> None:
     """Fail before any work when the output cannot be written."""
+    if path.is_dir():
+        raise UserError(f"--out {path}: is a folder; name the .hdf5 file to write")
     parent = path.resolve().parent
     if parent.exists() and not parent.is_dir():
-        raise SystemExit(f"--out {path}: cannot create folder {parent}: a file is in the way")
+        raise UserError(f"--out {path}: cannot create folder {parent}: a file is in the way")
     if not parent.exists():
         try:
             parent.mkdir(parents=True)
         except OSError as e:
-            raise SystemExit(f"--out {path}: cannot create folder {parent}: {e.strerror}")
+            raise UserError(f"--out {path}: cannot create folder {parent}: {e.strerror}")
     if not os.access(parent, os.W_OK):
-        raise SystemExit(f"--out {path}: folder {parent} is not writable")
+        raise UserError(f"--out {path}: folder {parent} is not writable")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def output_lock(out: Path):
+    """OUT.lock holds the pid of the run writing OUT and its parts: a second run on the same OUT stops; a lock
+    left by a process that is gone (killed) is taken over."""
+    lock = out.with_name(out.name + ".lock")
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            break
+        except FileExistsError:
+            text = lock.read_text().strip() if lock.exists() else ""
+            if text.isdigit() and _pid_alive(int(text)):
+                raise UserError(f"{lock}: another run (pid {text}) is writing {out}; wait for it to finish, or "
+                                f"remove the lock if pid {text} is no collect run")
+            lock.unlink(missing_ok=True)  # stale
+    else:
+        raise UserError(f"{lock}: another run keeps taking the lock on {out}")
+    with os.fdopen(fd, "w") as f:
+        f.write(str(os.getpid()))
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
 
 
 def env_args(task: str, tilt_deg: float) -> dict:
@@ -129,7 +172,7 @@ def _parts_dir(args) -> Path:
     if parts.exists() and meta.is_file():
         old = json.loads(meta.read_text())
         if old != settings:
-            raise SystemExit(f"{parts} holds an unfinished run with other settings {old}; remove it or re-run "
+            raise UserError(f"{parts} holds an unfinished run with other settings {old}; remove it or re-run "
                              f"with those settings")
     parts.mkdir(parents=True, exist_ok=True)
     meta.write_text(json.dumps(settings))
@@ -212,7 +255,7 @@ def collect(args) -> dict:
                     pool.terminate()
                     break
                 if n - sum(done.values()) > max_attempts:
-                    raise SystemExit(f"the {env_id} expert failed {n - sum(done.values())} times; giving up")
+                    raise UserError(f"the {env_id} expert failed {n - sum(done.values())} times; giving up")
     bar.close()
     chosen = kept(done)
     # attempts = every seed up to the last kept one (later seeds may have run in parallel; they do not count)
@@ -229,18 +272,23 @@ def collect(args) -> dict:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.num_demos < 1 or args.workers < 1:
-        raise SystemExit("--num-demos and --workers must be >= 1")
+        raise UserError(f"--num-demos and --workers must be >= 1, got {args.num_demos} and {args.workers}")
+    if args.seed < 0:  # numpy's seeds are unsigned
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
     check_output_path(args.out)
+    if args.out.exists() and not args.overwrite:
+        raise UserError(f"--out {args.out} exists; pass --overwrite to replace it, or choose another --out")
     env_id = TASKS[args.task]
     import envs  # noqa: F401
     from envs.experts import EXPERTS
 
     if env_id not in EXPERTS:
-        raise SystemExit(f"--task {args.task}: the {env_id} expert is not built yet "
-                         f"(available: {sorted(k for k, v in TASKS.items() if v in EXPERTS)})")
-    collect(args)
+        raise UserError(f"--task {args.task}: the {env_id} expert is not built yet "
+                        f"(available: {sorted(k for k, v in TASKS.items() if v in EXPERTS)})")
+    with output_lock(args.out):
+        collect(args)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -1,6 +1,7 @@
 """envs/collect.py: the file layout, replay from the recorded seed, resuming after an interruption."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -13,6 +14,9 @@ import numpy as np
 import pytest
 
 import envs  # noqa: F401
+from e3flow.errors import run_main
+from envs.collect import main as collect_main
+from envs.collect import output_lock
 from envs.tasks import TASKS_REVISION
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,6 +25,7 @@ SEED = 2  # seeds 2 and 3 are expert successes in collect's one-thread workers (
 OBS = {"point_cloud": ((1024, 6), np.float32), "robot0_eye_in_hand_image": ((84, 84, 3), np.uint8),
        "robot0_eef_pos": ((3,), np.float32), "robot0_eef_quat": ((4,), np.float32),
        "robot0_gripper_qpos": ((2,), np.float32)}
+MARKER = [-1.0, -1.0]  # finger openings no episode records: planted in a saved part, found in the output if reused
 
 
 def collect(out, *extra, wait=True, task="stack_blocks", seed=SEED):
@@ -38,21 +43,30 @@ def dataset(tmp_path_factory):
     proc = collect(out, wait=False)
     parts = out.with_name(out.name + ".parts")
     deadline = time.time() + 300
-    while time.time() < deadline and not list(parts.glob("seed_*[0-9].npz")):
+
+    def successes():
+        return [p for p in sorted(parts.glob("seed_*[0-9].npz")) if np.load(p)["success"]]
+
+    while time.time() < deadline and not successes():
         time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    first = sorted(parts.glob("seed_*[0-9].npz"))
-    assert first and not out.exists(), "the interrupted run must leave no output file"
-    saved = {p.name: np.load(p)["success"].item() for p in first}
+    assert successes() and not out.exists(), "the interrupted run must leave no output file"
+    assert out.with_name(out.name + ".lock").is_file()  # left by the killed run: the re-run takes it over
+    marked = successes()[0]
+    with np.load(marked) as z:
+        arrays = dict(z)
+    arrays["robot0_gripper_qpos"][-1] = MARKER
+    np.savez(marked, **arrays)
     res = collect(out)
     assert res.returncode == 0, res.stderr[-3000:]
-    return out, saved, json.loads(res.stdout.strip().splitlines()[-1])
+    return out, int(marked.stem.split("_")[1]), json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def test_layout(dataset):
     out, _, summary = dataset
     assert summary["demos"] == 2 and not out.with_name(out.name + ".parts").exists()
+    assert not out.with_name(out.name + ".lock").exists()
     with h5py.File(out) as f:
         data = f["data"]
         env_args = json.loads(data.attrs["env_args"])
@@ -74,9 +88,11 @@ def test_layout(dataset):
         assert list(f["mask/train"][:]) == [b"demo_0"] and list(f["mask/valid"][:]) == [b"demo_1"]
 
 
-def test_resume_kept_the_finished_episode(dataset):
-    out, saved, _ = dataset
-    assert f"seed_{SEED:07d}.npz" in saved  # the first episode survived the kill and was reused
+def test_resume_reused_the_saved_episode(dataset):
+    out, marked_seed, _ = dataset
+    with h5py.File(out) as f:
+        demo = next(g for g in f["data"].values() if g.attrs["seed"] == marked_seed)
+        np.testing.assert_array_equal(demo["obs/robot0_gripper_qpos"][-1], MARKER)  # read from the part, not re-run
 
 
 def test_replaying_the_actions_from_the_recorded_seed_succeeds(dataset):
@@ -121,3 +137,43 @@ def test_mistyped_task_and_unwritable_path_are_refused_before_work(tmp_path):
     (tmp_path / "file").write_text("")
     res = run("--task", "stack_blocks", "--out", str(tmp_path / "file" / "a.hdf5"))
     assert res.returncode != 0 and "a file is in the way" in res.stderr
+
+
+def refused(capsys, *args) -> str:
+    """collect's one-line error (exit code 2) for ARGS, in this process (it fails before any work)."""
+    assert run_main(collect_main, ["--task", "stack_blocks", "--num-demos", "1", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_a_finished_file_is_never_replaced_without_overwrite(dataset, capsys):
+    out, _, _ = dataset
+    before = out.read_bytes()
+    assert "exists; pass --overwrite" in refused(capsys, "--out", str(out))  # today's bug: --num-demos 1 replaced it
+    assert out.read_bytes() == before
+
+
+def test_folder_out_and_negative_seed_are_one_line_errors(tmp_path, capsys):
+    (tmp_path / "d.hdf5").mkdir()
+    assert f"--out {tmp_path / 'd.hdf5'}: is a folder" in refused(capsys, "--out", str(tmp_path / "d.hdf5"),
+                                                                  "--overwrite")
+    assert "--seed must be >= 0, got -1" in refused(capsys, "--out", str(tmp_path / "a.hdf5"), "--seed", "-1")
+    assert not (tmp_path / "a.hdf5.parts").exists()
+
+
+def test_a_second_run_on_the_same_out_is_stopped_by_the_lock(tmp_path, capsys):
+    out = tmp_path / "a.hdf5"
+    lock = tmp_path / "a.hdf5.lock"
+    with output_lock(out):
+        assert lock.read_text() == str(os.getpid())
+        err = refused(capsys, "--out", str(out))
+        assert f"{lock}: another run (pid {os.getpid()}) is writing {out}" in err
+        assert lock.read_text() == str(os.getpid())
+    assert not lock.exists()
+    gone = subprocess.Popen(["true"])
+    gone.wait()  # a pid that no longer runs: its lock is stale and taken over
+    lock.write_text(str(gone.pid))
+    with output_lock(out):
+        assert lock.read_text() == str(os.getpid())
+    assert not lock.exists()
