@@ -6,7 +6,9 @@ Run folder: ``train_config.json`` (the resolved run settings), ``log.jsonl`` (on
 ``tensorboard/`` (TensorBoard event files: per-step loss, grad norm, lr; per-epoch records),
 ``checkpoints/last/`` and ``checkpoints/best/`` (``config.json`` + ``model.safetensors`` of the EMA policy, which
 ``E3FlowPolicy.from_pretrained`` and ``e3flow eval`` load) and ``checkpoints/last/training_state.pt`` (optimizer,
-scheduler, raw weights, EMA, RNG states, step, epoch; loaded with ``weights_only=True``).
+scheduler, raw weights, EMA, RNG states, step, epoch and the batch inside it; loaded with ``weights_only=True``).
+An existing run resumes only with the settings it was started with (all but RESUMABLE); ``--new-run`` first moves
+it to ``OUT.old-N``.
 """
 
 from __future__ import annotations
