@@ -65,7 +65,7 @@ def test_predict_action_names_a_non_finite_output():
     name, weight = list(policy.network.unet.named_parameters())[-1]  # the U-Net's output layer
     with torch.no_grad():
         weight.fill_(float("nan"))
-    with pytest.raises(ValueError, match=f"predicted position, rotation, gripper is NaN or inf .*'network.unet.{name}'"):
+    with pytest.raises(ValueError, match=f"position, rotation, gripper is NaN or inf .*'network.unet.{name}'"):
         policy.predict_action(observation())
 
 
