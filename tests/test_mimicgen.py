@@ -85,14 +85,24 @@ def test_absolute_actions_replay_to_the_recorded_poses(files):
 
 
 def test_runner_replays_the_converted_actions_to_success(files):
-    """evaluate_robosuite with a policy whose chunks are the converted file's actions, 8 at a time."""
-    _, out = files
+    """evaluate_robosuite with a policy whose chunks are the converted file's actions, 8 at a time: it succeeds, and
+    the gripper orientation it observes at each chunk is the demo's at that step."""
+    raw, out = files
+    with h5py.File(raw) as f:
+        quat = f["data/demo_0/obs/robot0_eef_quat"][:]  # after each step
     with h5py.File(out) as f:
         env_args = json.loads(f["data"].attrs["env_args"])
         actions = torch.from_numpy(f["data/demo_0/actions"][:])
     policy = tiny_policy()
-    chunks = iter(actions.split(policy.config.n_action_steps))
-    policy.predict_action = lambda obs: {"action": next(chunks)[None]}
+    n = policy.config.n_action_steps
+    chunks, seen = iter(actions.split(n)), []
+
+    def replay(obs):
+        seen.append(obs["robot0_eef_quat"][0, -1].numpy())  # the latest observation
+        return {"action": next(chunks)[None]}
+
+    policy.predict_action = replay
     summary = mg.evaluate_robosuite(policy, env_args, episodes=1, max_steps=len(actions), seed0=SEED)
-    print(f"runner replay: {summary['episodes_detail'][0]['steps']} of {len(actions)} steps")
-    assert summary["success_rate"] == 1.0
+    err = angle_deg(np.stack(seen[1:]), quat[n * np.arange(1, len(seen)) - 1])
+    print(f"runner replay: {summary['episodes_detail'][0]['steps']} of {len(actions)} steps, {err.max():.2f} deg")
+    assert summary["success_rate"] == 1.0 and err.max() < 0.5
