@@ -98,10 +98,15 @@ if ! "$VENV/bin/python" -c 'import torch' 2>/dev/null; then
     log "installing torch $TORCH_VERSION (CUDA build, GPU machine)"
     "${PIP[@]}" install "torch==$TORCH_VERSION"
   else
-    # A CPU wheel from the machine's local wheel store if it has one, else PyTorch's CPU index.
+    # The CPU wheel alone from the machine's local wheel store if it has one (its dependencies come from the
+    # ordinary index below), else PyTorch's CPU index. Never both: the store may hold torch without its
+    # dependencies, and a retry against an index this machine cannot reach waits minutes per package.
     log "installing torch $TORCH_VERSION (CPU build)"
-    "${PIP[@]}" install --no-index "torch==$TORCH_VERSION" 2>/dev/null \
-      || "${PIP[@]}" install "torch==$TORCH_VERSION" --index-url https://download.pytorch.org/whl/cpu
+    if "${PIP[@]}" install --no-index --no-deps "torch==$TORCH_VERSION" 2>/dev/null; then
+      "${PIP[@]}" install "torch==$TORCH_VERSION"
+    else
+      "${PIP[@]}" install "torch==$TORCH_VERSION" --index-url https://download.pytorch.org/whl/cpu
+    fi
   fi
 fi
 
