@@ -34,6 +34,7 @@ class PiperSDKBackend:
     deploy/sim_arm.py plays the arm)."""
 
     GRIPPER_EFFORT = 1000  # 0.001 N m: 1 N m, gentle
+    feedback_period_s = 0.005  # the arm reports its joints at 200 Hz
 
     def __init__(self, can_name: str = "can0", virtual: bool = False, speed_percent: int = 100):
         self.can_name, self.virtual, self.speed_percent = can_name, virtual, speed_percent
@@ -84,13 +85,16 @@ class PiperSDKBackend:
 
 class TwinBackend:
     """The ManiSkill twin (``action_mode="joint"``) as an arm: the 200 Hz targets of each 10 Hz step are collected
-    and handed to the env, whose physics follows them (``PiperTwinEnv.follow_ticks``); time is the simulation's."""
+    and handed to the env, whose physics follows them (``PiperTwinEnv.follow_ticks``); time is the simulation's.
+    The joints are measured once per step, at the end of its physics (``feedback_period_s``)."""
 
     def __init__(self, env):
         if env.unwrapped.action_mode != "joint":
             raise ValueError("TwinBackend needs the env made with action_mode='joint'")
         self.env, self.ticks_per_step = env, env.unwrapped.ticks_per_step
-        self.t, self.last_obs, self.last_info = 0.0, None, None
+        self.feedback_period_s = 1.0 / env.unwrapped.control_freq
+        self.t = self.t_measured = 0.0
+        self.last_obs, self.last_info = None, None
         self._ticks: list[np.ndarray] = []
 
     def connect(self) -> None:
@@ -101,7 +105,7 @@ class TwinBackend:
 
     def state(self) -> ArmState:
         qpos = self.env.unwrapped.agent.robot.get_qpos()[0].cpu().numpy().astype(float)
-        return ArmState(self.t, qpos[:6], float(qpos[6]))
+        return ArmState(self.t_measured, qpos[:6], float(qpos[6]))
 
     def command(self, q, finger: float) -> None:
         self._ticks.append(np.asarray(q, float))
@@ -110,6 +114,7 @@ class TwinBackend:
             self.env.unwrapped.follow_ticks(self._ticks)
             self._ticks = []
             self.last_obs, _, _, _, self.last_info = self.env.step(np.r_[np.asarray(q, float), finger].astype(np.float32))
+            self.t_measured = self.t
 
     def emergency_stop(self) -> None:
         self.stopped = True  # the twin has nothing to halt; recorded for tests

@@ -17,14 +17,16 @@ import pytorch_kinematics as pk
 import torch
 
 from e3flow.policy import gram_schmidt
-from robots.piper import PIPER_DIR
+from robots.piper import PIPER_DIR, READY_QPOS
 
 URDF = PIPER_DIR / "piper.urdf"
 
 
 def action_to_matrix(action: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """10-D actions (..., 10) [position, column 1, column 2, gripper] -> homogeneous TCP poses (..., 4, 4)."""
+    """10-D actions (..., 10) [position, column 1, column 2, gripper] -> homogeneous TCP poses (..., 4, 4);
+    ValueError naming the pose for a non-finite one or for rotation columns that are zero or parallel."""
     a = torch.as_tensor(action, dtype=torch.float64)
+    check_pose_actions(a)
     cols = gram_schmidt(a[..., 3:9])
     c1, c2 = cols[..., :3], cols[..., 3:]
     T = torch.zeros(*a.shape[:-1], 4, 4, dtype=torch.float64)
@@ -32,6 +34,20 @@ def action_to_matrix(action: np.ndarray | torch.Tensor) -> torch.Tensor:
     T[..., :3, 3] = a[..., :3]
     T[..., 3, 3] = 1.0
     return T
+
+
+def check_pose_actions(a: torch.Tensor, min_norm: float = 1e-6) -> None:
+    """ValueError naming the first of the actions (..., 10) that is non-finite or whose rotation columns are
+    zero or parallel (nothing to orthonormalise: Gram-Schmidt would return NaN)."""
+    if a.shape[-1:] != (10,):
+        raise ValueError(f"pose actions must be (..., 10), got shape {tuple(a.shape)}")
+    flat = a.reshape(-1, 10)
+    c1, c2 = flat[:, 3:6], flat[:, 6:9]
+    finite = torch.isfinite(flat).all(-1)
+    rank_two = (c1.norm(dim=-1) > min_norm) & (torch.linalg.cross(c1, c2).norm(dim=-1) > min_norm * c2.norm(dim=-1))
+    for k in torch.nonzero(~finite | ~rank_two).flatten().tolist():
+        what = "is not finite" if not finite[k] else "has rotation columns that are zero or parallel"
+        raise ValueError(f"pose action {k} {what}: {np.round(flat[k].numpy(), 4).tolist()}")
 
 
 def matrix_to_action(T: np.ndarray | torch.Tensor, gripper) -> np.ndarray:
@@ -91,33 +107,52 @@ class PiperIK:
         ``extra_seeds`` (M, 6) adds starting points (e.g. for a reachability check far from the current joints);
         per pose, the converged solution nearest to q_seed wins.
         """
-        poses = np.asarray(poses)
+        poses = np.asarray(poses, float)
+        if poses.shape[-1] != 10 and not np.isfinite(poses).all():
+            k = int(np.flatnonzero(~np.isfinite(poses.reshape(len(poses), -1)).all(1))[0])
+            raise ValueError(f"pose {k} is not finite: {poses[k].tolist()}")
         T = action_to_matrix(poses) if poses.shape[-1] == 10 else torch.as_tensor(poses, dtype=torch.float64)
-        seed = torch.as_tensor(q_seed, dtype=torch.float64).reshape(1, 6)
-        seeds = seed if extra_seeds is None else torch.cat([seed, torch.as_tensor(extra_seeds, dtype=torch.float64).reshape(-1, 6)])
-        ik = pk.PseudoInverseIK(self.chain, joint_limits=self.limits, retry_configs=seeds,
-                                pos_tolerance=self.pos_tolerance, rot_tolerance=self.rot_tolerance,
-                                max_iterations=self.max_iterations, early_stopping_any_converged=extra_seeds is None,
-                                early_stopping_no_improvement=None, lr=self.lr)
-        sol = ik.solve(pk.Transform3d(matrix=T))
-        lo, hi = self.limits.numpy().T
-        # the solver may overshoot a limit slightly: clamp, then judge the clamped joints by their own FK
-        cand = np.clip(sol.solutions.numpy(), lo, hi)  # (T, M, 6)
-        Tg = T.numpy()
-        pos_all, rot_all = self.pose_error(cand, np.broadcast_to(Tg[:, None], (*cand.shape[:2], 4, 4)))
-        converged = (pos_all <= self.pos_tolerance) & (rot_all <= self.rot_tolerance)
-        score = np.where(converged, np.abs(cand - seed.numpy()).max(-1), 1e3 + pos_all + rot_all)
-        best = score.argmin(1)
-        rows = np.arange(len(cand))
-        q, pos_err, rot_err = cand[rows, best], pos_all[rows, best], rot_all[rows, best]
-        bad = np.flatnonzero((pos_err > self.pos_tolerance) | (rot_err > self.rot_tolerance))
+        seed = np.asarray(q_seed, float).reshape(6)
+        seeds = seed[None] if extra_seeds is None else np.vstack([seed, np.asarray(extra_seeds, float).reshape(-1, 6)])
+        q, pos_err, rot_err = self._solve(T, seeds, nearest_to=seed, any_converged=extra_seeds is None)
+        # A pose far along the chunk can be out of the solver's reach from the current joints: continue from the
+        # previous pose's solution, then from the ready pose too (as the twin does); the jump check below still
+        # refuses a branch flip.
+        for k in np.flatnonzero(~self._converged(pos_err, rot_err)):
+            prev = q[k - 1] if k else seed
+            qk, pos_k, rot_k = self._solve(T[k:k + 1], np.vstack([prev, READY_QPOS]), nearest_to=prev, any_converged=False)
+            if not self._converged(pos_k, rot_k)[0]:
+                break  # the chunk is refused at pose k: the rest need not be tried
+            q[k], pos_err[k], rot_err[k] = qk[0], pos_k[0], rot_k[0]
+        bad = np.flatnonzero(~self._converged(pos_err, rot_err))
         if len(bad):
             k = int(bad[0])
             return IKResult(q, pos_err, rot_err, False, f"pose {k} of {len(q)} is unreachable: off by "
                             f"{pos_err[k] * 1000:.1f} mm and {np.degrees(rot_err[k]):.2f} deg")
-        steps = np.abs(np.diff(np.concatenate([seed.numpy(), q]), axis=0)).max(axis=1)
+        steps = np.abs(np.diff(np.concatenate([seed[None], q]), axis=0)).max(axis=1)
         if steps.max() > self.max_step:
             k = int(steps.argmax())
             return IKResult(q, pos_err, rot_err, False, f"pose {k} jumps {steps[k]:.2f} rad from the previous one "
                             f"(more than {self.max_step}): a branch flip or an out-of-reach chunk")
         return IKResult(q, pos_err, rot_err, True, "ok")
+
+    def _solve(self, T: torch.Tensor, seeds: np.ndarray, nearest_to: np.ndarray, any_converged: bool):
+        """Poses T (n, 4, 4) from every seed (M, 6) -> per pose the converged solution nearest to ``nearest_to``
+        (else the closest miss): joints (n, 6), position and rotation errors (n,)."""
+        ik = pk.PseudoInverseIK(self.chain, joint_limits=self.limits, retry_configs=torch.as_tensor(seeds),
+                                pos_tolerance=self.pos_tolerance, rot_tolerance=self.rot_tolerance,
+                                max_iterations=self.max_iterations, early_stopping_any_converged=any_converged,
+                                early_stopping_no_improvement=None, lr=self.lr)
+        sol = ik.solve(pk.Transform3d(matrix=T))
+        lo, hi = self.limits.numpy().T
+        # the solver may overshoot a limit slightly: clamp, then judge the clamped joints by their own FK
+        cand = np.clip(sol.solutions.numpy(), lo, hi)  # (n, M, 6)
+        Tg = T.numpy()
+        pos_all, rot_all = self.pose_error(cand, np.broadcast_to(Tg[:, None], (*cand.shape[:2], 4, 4)))
+        score = np.where(self._converged(pos_all, rot_all), np.abs(cand - nearest_to).max(-1), 1e3 + pos_all + rot_all)
+        best = score.argmin(1)
+        rows = np.arange(len(cand))
+        return cand[rows, best], pos_all[rows, best], rot_all[rows, best]
+
+    def _converged(self, pos_err: np.ndarray, rot_err: np.ndarray) -> np.ndarray:
+        return (pos_err <= self.pos_tolerance) & (rot_err <= self.rot_tolerance)  # NaN is not

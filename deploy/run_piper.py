@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", type=Path, help="camera config JSON for the real rig (deploy/cameras.py)")
     p.add_argument("--max-steps", type=int, default=300, help="policy steps (10 Hz) per episode")
     p.add_argument("--seed", type=int, default=100000, help="twin episode seed (default: %(default)s)")
+    p.add_argument("--yes", action="store_true", help="move the real arm without asking for confirmation first")
     add_debug_argument(p)
     return p
 
@@ -97,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
 
         if args.cameras is None:
             raise SystemExit("the real arm needs --cameras FILE (serials and the head camera's extrinsic)")
+        confirm_real_arm(args)
         backend = PiperSDKBackend(args.can)
         rig = RealSenseRig.from_file(args.cameras)
         loop = DeployLoop(policy, backend, rig.observer(backend), clock=WallClock(), n_obs_steps=n_obs)
@@ -112,7 +114,22 @@ def main(argv: list[str] | None = None) -> int:
     if result.refused_chunks:
         summary["first_refusal"] = result.refused_chunks[0]
     print(json.dumps(summary))
+    if result.chunks and len(result.refused_chunks) == result.chunks:
+        print(f"every chunk was refused ({result.chunks} of {result.chunks}): the policy's poses are out of reach, "
+              f"first: {result.refused_chunks[0][1]}", file=sys.stderr)
+        return 1
     return 0 if result.parked and not result.stopped_by else 1
+
+
+def confirm_real_arm(args) -> None:
+    """The real arm moves only after the user says so (or passed --yes)."""
+    if args.yes:
+        return
+    prompt = f"This moves the real PIPER on {args.can}. Keep clear of it and a hand on the e-stop. Type 'yes': "
+    if not sys.stdin.isatty():
+        raise SystemExit("refusing to move the real arm without confirmation: run in a terminal or pass --yes")
+    if input(prompt).strip().lower() != "yes":
+        raise SystemExit("not confirmed: the arm was not touched")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,18 @@
 """Jerk-limited joint trajectories at 200 Hz through the IK waypoints of an action chunk (ruckig, online).
 
     smoother = Smoother(q_now)
-    ticks = smoother.follow(waypoints, waypoint_dt=0.1)      # (T, 6) at the policy's 10 Hz -> (20 T, 6) at 200 Hz
+    q = smoother.tick(target)                                  # one 200 Hz tick towards a waypoint (6,)
+    ticks = smoother.follow(waypoints, waypoint_dt=0.1)        # (T, 6) at the policy's 10 Hz -> (N, 6) at 200 Hz
 
-Every 200 Hz tick asks ruckig for the next state towards the current waypoint, with a target velocity that points
-at the next one, so the arm flows through a chunk instead of stopping at each waypoint. Velocity, acceleration and
-jerk stay within ``JointLimits`` (below the PIPER firmware's caps of 3 rad/s and 5 rad/s^2). Never use ruckig's
-``intermediate_positions``: the community build sends those to a cloud service.
+Every tick asks ruckig for the time-optimal next state that comes to rest at the current waypoint; the next
+waypoint replaces it when its 10 Hz slot begins. This is how the twin executes its pose actions and so how every
+demonstration was executed, and it cannot overshoot: at each tick the arm can still stop at its current waypoint,
+so along a monotone run of waypoints a joint never passes the last one, and where they turn back it stops at or
+before the waypoint it was heading for. The commanded joints stay inside the per-joint range of the start and
+the waypoints (a target *velocity* towards the next waypoint, tried before, wound joints the other way first when
+the arm started from rest, towards a limit). Velocity, acceleration and jerk stay within ``JointLimits`` (below
+the PIPER firmware's caps of 3 rad/s and 5 rad/s^2). Never use ruckig's ``intermediate_positions``: the community
+build sends those to a cloud service.
 """
 
 from __future__ import annotations
@@ -52,25 +58,22 @@ class Smoother:
         return (np.array(self.inp.current_position), np.array(self.inp.current_velocity),
                 np.array(self.inp.current_acceleration))
 
-    def tick(self, target: np.ndarray, target_velocity: np.ndarray | None = None) -> np.ndarray:
-        """One 200 Hz step towards ``target`` (6,), arriving with ``target_velocity``; returns the new position."""
+    def tick(self, target: np.ndarray) -> np.ndarray:
+        """One 200 Hz step towards rest at ``target`` (6,); returns the new position."""
         target = [float(x) for x in target]
-        v = [0.0] * 6 if target_velocity is None else np.clip(target_velocity, -self.limits.velocity,
-                                                               self.limits.velocity).tolist()
-        # Round-off (1e-15 rad/s from subtracting equal waypoints, 1e-16 rad off the target at rest) makes ruckig
-        # fail to find a profile: snap such values (1e-9 rad is far below the encoders' 1e-5 rad). Plain floats:
-        # six of them cost less than numpy's per-call overhead on this 200 Hz path.
+        # Round-off (1e-15 rad/s, 1e-16 rad off the target at rest) makes ruckig fail to find a profile: snap such
+        # values (1e-9 rad is far below the encoders' 1e-5 rad). Plain floats: six of them cost less than numpy's
+        # per-call overhead on this 200 Hz path.
         inp = self.inp
         q, dq, ddq = inp.current_position, inp.current_velocity, inp.current_acceleration
         for i in range(6):
-            v[i] = 0.0 if abs(v[i]) < SNAP else v[i]
             dq[i] = 0.0 if abs(dq[i]) < SNAP else dq[i]
             ddq[i] = 0.0 if abs(ddq[i]) < SNAP else ddq[i]
-            if v[i] == dq[i] == ddq[i] == 0.0 and abs(q[i] - target[i]) < SNAP:
+            if dq[i] == ddq[i] == 0.0 and abs(q[i] - target[i]) < SNAP:
                 q[i] = target[i]
         inp.current_position, inp.current_velocity, inp.current_acceleration = q, dq, ddq
         inp.target_position = target
-        inp.target_velocity = v
+        inp.target_velocity = [0.0] * 6
         inp.target_acceleration = [0.0] * 6
         try:
             result = self.otg.update(self.inp, self.out)
@@ -82,24 +85,18 @@ class Smoother:
         return np.array(self.out.new_position)
 
     def follow(self, waypoints: np.ndarray, waypoint_dt: float = 0.1, settle: bool = True) -> np.ndarray:
-        """Waypoints (T, 6) spaced ``waypoint_dt`` apart -> positions (N, 6) at 200 Hz.
-
-        Each waypoint is the target for waypoint_dt seconds, approached with the velocity that leads to the next
-        one; with ``settle`` the last waypoint is held until the arm is at rest there.
-        """
+        """Waypoints (T, 6), each the target for ``waypoint_dt`` seconds -> positions (N, 6) at 200 Hz; with
+        ``settle`` the last waypoint is held until the arm is at rest there."""
         waypoints = np.asarray(waypoints, float)
         ticks_per = max(1, round(waypoint_dt / self.dt))
-        out = []
-        for k, target in enumerate(waypoints):
-            nxt = waypoints[k + 1] if k + 1 < len(waypoints) else target
-            v = (nxt - target) / waypoint_dt
-            for _ in range(ticks_per):
-                out.append(self.tick(target, v))
-        while settle:
-            q, dq, _ = self.state
-            if np.abs(q - waypoints[-1]).max() < 1e-6 and np.abs(dq).max() < 1e-6:
-                break
+        out = [self.tick(target) for target in waypoints for _ in range(ticks_per)]
+        while settle and not self.at_rest(waypoints[-1]):
             out.append(self.tick(waypoints[-1]))
             if len(out) > 200 * 60:
                 raise RuntimeError("trajectory did not settle within a minute")
         return np.array(out)
+
+    def at_rest(self, q, tol: float = 1e-6) -> bool:
+        """At rest on q (6,), within tol (rad and rad/s)."""
+        pos, vel, _ = self.state
+        return bool(np.abs(pos - q).max() < tol and np.abs(vel).max() < tol)

@@ -18,15 +18,10 @@ from mani_skill.agents.registration import register_agent
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import common
 
-from robots.piper import PIPER_DIR
+from robots.piper import FINGER_OPEN, FINGER_SQUEEZE, PIPER_DIR, READY_QPOS, ZERO_QPOS  # noqa: F401 (re-exported)
 
 ARM_JOINTS = [f"joint{i}" for i in range(1, 7)]
 GRIPPER_JOINTS = ["finger_left_joint", "finger_right_joint"]
-FINGER_OPEN = 0.035
-#: tcp 0.1 m above the base plane at x = 0.3 m, pointing straight down, fingers closing along world y
-READY_QPOS = np.array([0.0, 1.6369, -1.1959, 0.0, 1.2171, 0.0])
-#: all joints zero: the folded pose the firmware reports as home; where the arm parks before motors go off
-ZERO_QPOS = np.zeros(6)
 #: wrist D435 colour stream, cropped square and resized to the policy's 84x84
 WRIST_FOV = np.deg2rad(58.0)
 
@@ -64,7 +59,7 @@ class Piper(BaseAgent):
                                                stiffness=self.arm_stiffness, damping=self.arm_damping,
                                                force_limit=self.arm_force_limit, use_delta=True)
         gripper = PDJointPosMimicControllerConfig(
-            self.gripper_joint_names, lower=-0.005, upper=FINGER_OPEN,  # a little below 0 keeps force on thin objects
+            self.gripper_joint_names, lower=FINGER_SQUEEZE, upper=FINGER_OPEN,  # below 0 keeps force on thin objects
             stiffness=self.gripper_stiffness, damping=self.gripper_damping, force_limit=self.gripper_force_limit,
             normalize_action=False, mimic={"finger_right_joint": {"joint": "finger_left_joint"}},
         )

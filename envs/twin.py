@@ -124,8 +124,11 @@ class PiperTwinEnv(BaseEnv):
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (10,):
             raise ValueError(f"pose action must have 10 values, got shape {np.asarray(action).shape}")
-        base_inv = np.linalg.inv(self.base_pose.to_transformation_matrix())
-        T = base_inv @ action_to_matrix(a).numpy()
+        try:
+            T_world = action_to_matrix(a).numpy()
+        except ValueError as e:  # a non-finite or degenerate pose never reaches the IK and the smoother
+            raise ValueError(f"step {int(self._elapsed_steps[0])}: {e}") from None
+        T = np.linalg.inv(self.base_pose.to_transformation_matrix()) @ T_world
         result = self.ik.solve(T[None], self._joint_target)
         if not result.ok:  # a second try from the ready pose too; the step limit still forbids jumps
             result = self.ik.solve(T[None], self._joint_target, extra_seeds=READY_QPOS[None])

@@ -151,11 +151,23 @@ def tiny_checkpoint(path):
 
 
 @pytest.mark.parametrize("mode", [["--sim", "StackBlocks-v1"], ["--dry-run"]])
-def test_run_piper_completes_a_short_episode(tmp_path, mode):
+def test_run_piper_runs_a_short_episode_and_fails_when_every_chunk_is_refused(tmp_path, mode):
+    """The random-weight tiny checkpoint asks for poses far out of reach: every chunk is refused, the arm holds
+    and parks, and the run says so and exits 1 (the plumbing, not the policy)."""
     tiny_checkpoint(tmp_path / "ckpt")
     res = subprocess.run([sys.executable, "deploy/run_piper.py", "--checkpoint", str(tmp_path / "ckpt"), *mode,
                           "--max-steps", "3"], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-3000:]
     summary = json.loads(res.stdout.strip().splitlines()[-1])
-    assert summary["steps"] >= 3 and summary["parked"] and summary["stopped_by"] == ""
+    assert summary["steps"] >= 3 and summary["parked"] and summary["stopped_by"] == "", res.stderr[-3000:]
     assert summary["mode"] == ("sim" if "--sim" in mode else "dry-run")
+    assert summary["refused_chunks"] == summary["chunks"] == 3
+    assert res.returncode == 1 and "every chunk was refused (3 of 3)" in res.stderr
+
+
+def test_the_real_arm_is_not_moved_without_confirmation(tmp_path):
+    tiny_checkpoint(tmp_path / "ckpt")
+    (tmp_path / "rig.json").write_text("{}")
+    res = subprocess.run([sys.executable, "deploy/run_piper.py", "--checkpoint", str(tmp_path / "ckpt"), "--can",
+                          "can_absent", "--cameras", str(tmp_path / "rig.json")], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert res.returncode != 0 and "without confirmation" in res.stderr and "--yes" in res.stderr
