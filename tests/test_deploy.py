@@ -3,6 +3,7 @@ twin (motion, parking, the watchdog), and deploy/run_piper.py --sim and --dry-ru
 
 import json
 import math
+import signal
 import subprocess
 import sys
 import time
@@ -15,10 +16,12 @@ import torch
 
 import envs  # noqa: F401
 from deploy.backends import PiperSDKBackend, TwinBackend
-from deploy.ik import matrix_to_action
-from deploy.loop import DeployLoop, SimClock
+from deploy.ik import PiperIK, matrix_to_action
+from deploy.loop import PARK_TOLERANCE, DeployLoop, SimClock, WallClock
+from deploy.safety import SafetyLayer, SafetyLimits
 from deploy.sim_arm import SimulatedPiper
-from envs.piper import READY_QPOS
+from envs.experts import run_expert
+from robots.piper import FINGER_OPEN, FINGER_SQUEEZE, READY_QPOS
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,13 +65,149 @@ class ScriptedPolicy:
         return {"action": torch.from_numpy(chunk)[None]}
 
 
-def twin_loop(env, policy, backend=None):
+def twin_loop(env, policy, backend=None, loop_class=DeployLoop, **kwargs):
     from deploy.run_piper import twin_observer
 
     backend = backend or TwinBackend(env)
     u = env.unwrapped
-    return DeployLoop(policy, backend, twin_observer(env), clock=SimClock(backend),
-                      base_from_world=np.linalg.inv(u.base_pose.to_transformation_matrix()))
+    observe = twin_observer(env) if u.obs_mode != "none" else dict  # replayed demos need no observation
+    return loop_class(policy, backend, observe, clock=SimClock(backend),
+                      base_from_world=np.linalg.inv(u.base_pose.to_transformation_matrix()),
+                      is_success=lambda: bool(u.evaluate()["success"][0]), **kwargs)
+
+
+class RecordingTwin(TwinBackend):
+    """The twin, keeping every sent (joints, finger) and whether the motors were disabled or quick-stopped."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.sent, self.disabled, self.stopped = [], False, False
+
+    def command(self, q, finger):
+        self.sent.append((np.array(q), finger))
+        super().command(q, finger)
+
+    def disable(self):
+        self.disabled = True
+
+    def emergency_stop(self):
+        self.stopped = True
+
+
+class WatchedLoop(DeployLoop):
+    """Records how far the commanded joints leave, per joint, the range of each executed chunk's waypoints, the
+    joints it started from and the previous chunk's last waypoint (where the arm may still be heading)."""
+
+    excursion = 0.0
+
+    def _execute(self, q_waypoints, fingers, result, max_steps):
+        n0 = len(self.backend.sent)
+        span = np.vstack([self.q_cmd, getattr(self, "last_waypoint", self.q_cmd), q_waypoints])
+        try:
+            super()._execute(q_waypoints, fingers, result, max_steps)
+        finally:
+            self.last_waypoint = q_waypoints[-1]
+            sent = np.array([q for q, _ in self.backend.sent[n0:]]).reshape(-1, 6)
+            self.excursion = max(self.excursion, (span.min(0) - sent).max(initial=0), (sent - span.max(0)).max(initial=0))
+
+
+HULL_MARGIN = 0.01  # rad; measured up to 5e-3 over 12 demos of the four tasks (ruckig's time synchronisation)
+TASKS = ["StackBlocks-v1", "StoringToys-v1", "BottlePlace-v1", "Assembly-v1"]
+
+
+@pytest.fixture(scope="module")
+def expert_demos():
+    """Fresh expert demonstrations, env id -> [(seed, actions (T, 10))] (seeds the experts solve)."""
+    demos = {}
+    for env_id in TASKS:
+        e = gym.make(env_id, obs_mode="none")
+        demos[env_id] = []
+        for seed in (100, 101):
+            success, actions = run_expert(e, seed)
+            assert success, f"the {env_id} expert fails seed {seed}"
+            demos[env_id].append((seed, np.array(actions, float)))
+        e.close()
+    return demos
+
+
+@pytest.mark.parametrize("env_id", TASKS)
+def test_expert_demos_run_through_the_deploy_loop_and_succeed_on_the_twin(expert_demos, env_id):
+    """The demos' own actions as the policy, in chunks of 8, through IK -> smoother -> safety -> twin: no refusal,
+    no safety stop, success; the commands stay inside each chunk's range; then the arm parks from where the task
+    left it, every parking tick inside the limits, and only then are the motors disabled."""
+    e = gym.make(env_id, action_mode="joint", obs_mode="none")
+    lo, hi = PiperIK().limits.numpy().T
+    for seed, actions in expert_demos[env_id]:
+        e.reset(seed=seed)
+        backend = RecordingTwin(e)
+        loop = twin_loop(e, ScriptedPolicy(actions), backend, loop_class=WatchedLoop)
+        result = loop.run(max_steps=len(actions) + 40)
+        assert result.stopped_by == "" and not result.refused_chunks, (seed, result)
+        assert result.success, seed
+        assert loop.excursion <= HULL_MARGIN, (seed, loop.excursion)
+        sent = np.array([q for q, _ in backend.sent])
+        assert np.all(sent >= lo) and np.all(sent <= hi)
+        assert np.abs(sent[-1] - READY_QPOS).max() < 1e-4 and backend.disabled and not backend.stopped
+        assert np.abs(backend.state().q - READY_QPOS).max() <= PARK_TOLERANCE
+    e.close()
+
+
+def test_an_expert_demo_runs_on_the_simulated_arm(expert_demos):
+    """The --dry-run path: piper_sdk over the virtual CAN bus, the simulated arm, real time."""
+    seed, actions = expert_demos["StackBlocks-v1"][0]
+    arm = SimulatedPiper("piper_test_demo", READY_QPOS)
+    try:
+        loop = DeployLoop(ScriptedPolicy(actions), PiperSDKBackend("piper_test_demo", virtual=True), dict,
+                          clock=WallClock())
+        result = loop.run(max_steps=len(actions))
+        assert result.stopped_by == "" and not result.refused_chunks and result.steps == len(actions)
+        assert result.parked and not arm.enabled.any()  # parked, then disabled
+        assert np.abs(arm.q - READY_QPOS).max() <= PARK_TOLERANCE
+    finally:
+        arm.close()
+
+
+class FrozenPiper(SimulatedPiper):
+    """The simulated arm with its joints stuck (a jam), still reporting them at 200 Hz."""
+
+    def _step(self):
+        q = self.q.copy()
+        super()._step()
+        self.q = q
+
+
+def test_a_jammed_arm_is_not_disabled_away_from_the_park_pose():
+    start = READY_QPOS + np.array([0.18, 0, 0, 0, 0, 0])
+    arm = FrozenPiper("piper_test_jam", start)
+    backend = PiperSDKBackend("piper_test_jam", virtual=True)
+    stops = []
+    backend.emergency_stop = lambda: stops.append(True)
+    try:
+        result = DeployLoop(ScriptedPolicy([]), backend, dict, clock=WallClock()).run(max_steps=0)
+        assert not result.parked and "parking failed: SafetyError" in result.stopped_by
+        assert stops and arm.enabled.all() and "motors left enabled" in result.stopped_by
+    finally:
+        arm.close()
+
+
+def test_a_refused_tick_leaves_the_smoother_at_rest_at_the_last_sent_target(env):
+    """joint1 may not pass READY + 0.02 rad: a chunk turning it 0.1 rad is stopped there, and parking starts from
+    the last target that was sent, at rest (it used to start from the refused state and fail)."""
+    env.reset(seed=0)
+    ik = PiperIK()
+    T = ik.forward(READY_QPOS + np.array([0.1, 0, 0, 0, 0, 0]))
+    lo, hi = ik.limits.numpy().T
+    hi[0] = READY_QPOS[0] + 0.02
+    safety = SafetyLayer(SafetyLimits(tuple(lo), tuple(hi), stale_feedback_s=0.15), lambda q: ik.forward(q))
+    backend = RecordingTwin(env)
+    loop = twin_loop(env, ScriptedPolicy([matrix_to_action(T, FINGER_OPEN)]), backend, safety=safety)
+    park, at_park = loop.park, []
+    loop.park = lambda: (at_park.append((*loop.smoother.state, backend.sent[-1][0])), park())
+    result = loop.run(max_steps=8)
+    assert result.stopped_by.startswith("SafetyError: joint1 target") and result.parked and backend.disabled
+    q, dq, ddq, last_sent = at_park[0]
+    np.testing.assert_array_equal(q, last_sent)
+    assert q[0] <= hi[0] and np.abs(dq).max() == 0 and np.abs(ddq).max() == 0
 
 
 @pytest.fixture(scope="module")
@@ -171,3 +310,65 @@ def test_the_real_arm_is_not_moved_without_confirmation(tmp_path):
                           "can_absent", "--cameras", str(tmp_path / "rig.json")], cwd=ROOT, capture_output=True,
                          text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert res.returncode != 0 and "without confirmation" in res.stderr and "--yes" in res.stderr
+
+
+class InterruptedPolicy(ScriptedPolicy):
+    """Ctrl-C while thinking about the second chunk, after one chunk moved the arm away from the park pose."""
+
+    def predict_action(self, obs):
+        if self.i:
+            raise KeyboardInterrupt
+        return super().predict_action(obs)
+
+
+def sideways_poses(env, metres=0.04, finger=0.02, n=8):
+    T0 = env.unwrapped.tcp_matrix()
+    poses = []
+    for s in np.linspace(0, 1, n):
+        T = T0.copy()
+        T[1, 3] += metres * s
+        poses.append(matrix_to_action(T, finger))
+    return poses
+
+
+def test_a_second_ctrl_c_while_parking_cannot_skip_the_disable(env):
+    env.reset(seed=0)
+    backend = RecordingTwin(env)
+    command = backend.command
+
+    def command_and_interrupt(q, finger):  # the second Ctrl-C, in the middle of parking
+        command(q, finger)
+        if len(backend.sent) == 8 * 20 + 10:
+            signal.raise_signal(signal.SIGINT)
+
+    backend.command = command_and_interrupt
+    result = twin_loop(env, InterruptedPolicy(sideways_poses(env)), backend).run(max_steps=20)
+    assert result.stopped_by.startswith("KeyboardInterrupt") and result.parked and backend.disabled
+    assert len(backend.sent) > 8 * 20 + 10 and not backend.stopped
+
+
+class FailingEnable(RecordingTwin):
+    def enable(self):
+        raise TimeoutError("the arm's motors did not report enabled within 5 s")
+
+
+def test_a_failed_enable_gets_the_same_cleanup(env):
+    env.reset(seed=0)
+    backend = FailingEnable(env)
+    result = twin_loop(env, ScriptedPolicy(sideways_poses(env)), backend).run(max_steps=8)
+    assert result.stopped_by.startswith("TimeoutError") and result.steps == 0
+    assert result.parked and backend.disabled and not backend.stopped
+
+
+def test_gripper_commands_are_clamped_and_a_non_finite_chunk_stops_the_run(env):
+    env.reset(seed=0)
+    poses = sideways_poses(env, metres=0.0)
+    poses[2][9], poses[5][9] = 0.5, -0.3  # far outside [-0.005, 0.035]
+    backend = RecordingTwin(env)
+    result = twin_loop(env, ScriptedPolicy(poses), backend).run(max_steps=8)
+    fingers = [f for _, f in backend.sent]
+    assert result.stopped_by == "" and min(fingers) == FINGER_SQUEEZE and max(fingers) == FINGER_OPEN
+    poses[3][0] = np.nan
+    result = twin_loop(env, ScriptedPolicy(poses), RecordingTwin(env)).run(max_steps=8)
+    assert result.stopped_by.startswith("SafetyError: the policy's action 3 at step 0 is not finite")
+    assert result.parked and result.steps == 0

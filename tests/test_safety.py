@@ -59,3 +59,37 @@ def test_watchdog_stops_on_stale_feedback_and_stale_commands(safety):
     fresh = SafetyLayer.for_piper()
     with pytest.raises(SafetyError, match="no joint feedback yet"):
         fresh.check(READY_QPOS, 0.0)
+
+
+def test_parking_may_leave_a_limit_only_towards_the_inside():
+    s = SafetyLayer.for_piper()
+    hi5 = s.q_hi[4]
+    q = READY_QPOS.copy()
+    q[4] = hi5 + 0.004  # measured just past joint5's limit (e.g. a limit with a margin)
+    s.observed(0.0, q)
+    inward, outward = q.copy(), q.copy()
+    inward[4] -= 0.002
+    outward[4] += 0.001
+    with pytest.raises(SafetyError, match="joint5 target"):
+        s.check(inward, 0.0)  # not while running
+    with pytest.raises(SafetyError, match="joint5 target"):
+        s.check(outward, 0.0, watchdog=False, parking=True)
+    np.testing.assert_array_equal(s.check(inward, 0.0, watchdog=False, parking=True), inward)
+
+
+def test_a_joint_that_stops_following_its_commands_is_a_jam():
+    s = SafetyLayer.for_piper()
+    s.observed(0.0, READY_QPOS)
+    q = READY_QPOS.copy()
+    for k in range(1, 60):  # joint1 commanded at 2 rad/s while the arm stays put
+        q = q + np.array([0.01, 0, 0, 0, 0, 0])
+        s.check(q, k * 0.005, watchdog=False)
+        if k < 20:  # within 0.1 rad + 0.2 s x 2 rad/s of its command: normal lag
+            s.observed(k * 0.005, READY_QPOS)
+    with pytest.raises(SafetyError, match="joint1 measured .* from its command .*: a jam"):
+        s.observed(60 * 0.005, READY_QPOS)
+
+
+def test_the_ready_pose_keeps_a_margin_from_every_limit():
+    s = SafetyLayer.for_piper()
+    assert np.minimum(READY_QPOS - s.q_lo, s.q_hi - READY_QPOS).min() >= 0.05

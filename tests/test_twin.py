@@ -94,6 +94,17 @@ def test_pose_actions_follow_the_deploy_smoother(env, monkeypatch):
         u.follow_ticks(np.zeros((10, 6)))
 
 
+def test_non_finite_and_degenerate_pose_actions_are_errors_naming_the_step(env):
+    env.reset(seed=0)
+    T = env.unwrapped.tcp_matrix()
+    good = np.concatenate([T[:3, 3], T[:3, 0], T[:3, 1], [0.03]]).astype(np.float32)
+    env.step(good)
+    for bad, what in [(np.zeros(10), "zero or parallel"), (np.r_[good[:6], 2 * good[3:6], 0.03], "zero or parallel"),
+                      (np.r_[np.nan, good[1:]], "not finite"), (np.r_[good[:9], np.inf], "not finite")]:
+        with pytest.raises(ValueError, match=f"step 1: pose action 0 .*{what}"):
+            env.step(bad.astype(np.float32))
+
+
 def test_tilt_rotates_table_robot_and_objects():
     tilted = gym.make("StackBlocks-v1", tilt_deg=10.0)
     try:
