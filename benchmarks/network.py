@@ -16,8 +16,8 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from contract.rotations import quat_xyzw_to_matrix
 from e3flow.model.network import E3FlowNetwork, NetworkConfig
-from e3flow.model.proprio import quat_xyzw_to_matrix
 
 
 def timed(fn, repeats: int, device: str) -> float:

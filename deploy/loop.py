@@ -21,15 +21,16 @@ import signal
 import sys
 import threading
 import time
-from collections import deque
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from contract.actions import action_to_matrix
+from contract.observation import ObservationHistory
 from deploy.backends import ArmState
-from deploy.ik import PiperIK, action_to_matrix
+from deploy.ik import PiperIK
 from deploy.safety import SafetyError, SafetyLayer, SafetyLimits
 from deploy.smoothing import TICK, Smoother
 from robots.piper import FINGER_OPEN, FINGER_SQUEEZE, READY_QPOS
@@ -149,9 +150,9 @@ class DeployLoop:
         self.q_cmd, self.finger = self.measured.q, self.measured.finger
         self._t_next = self.clock.now()
 
-    def _chunk(self, history: deque, result: RunResult) -> np.ndarray:
+    def _chunk(self, history: ObservationHistory, result: RunResult) -> np.ndarray:
         """The policy's next chunk (n_action_steps, 10), checked to be finite."""
-        batch = {k: torch.stack([h[k] for h in history], 1) for k in history[0]}
+        batch = history.stacked()
         t0 = time.perf_counter()
         with torch.inference_mode():
             chunk = self.policy.predict_action(batch)["action"][0].double().numpy()
@@ -167,12 +168,9 @@ class DeployLoop:
             self.backend.connect()
             self.backend.enable()
             self._start()
-            history: deque = deque(maxlen=self.n_obs_steps)
+            history = ObservationHistory(self.n_obs_steps)
             while result.steps < max_steps and not self.is_success():
-                obs = self.observe()
-                history.append(obs)
-                while len(history) < self.n_obs_steps:  # the first step fills the history
-                    history.appendleft(obs)
+                history.push(self.observe())
                 chunk = self._chunk(history, result)
                 ik = self.ik.solve(self._to_base(chunk), self.q_cmd)
                 result.chunks += 1

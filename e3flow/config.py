@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from e3flow.errors import checked_fields
+from e3flow.errors import DictConfig
 from e3flow.model.network import NetworkConfig
 
 METHODS = ("rectified_flow", "ddpm", "ddim", "meanflow", "alphaflow")
@@ -14,7 +14,7 @@ DEFAULT_STEPS = {"rectified_flow": 10, "ddpm": 100, "ddim": 10, "meanflow": 1, "
 
 
 @dataclass
-class E3FlowConfig:
+class E3FlowConfig(DictConfig):
     """Every knob of the policy. Variants of the paper's tables are values of ``method`` and ``fusion``."""
 
     n_obs_steps: int = 2
@@ -65,10 +65,3 @@ class E3FlowConfig:
     def preset(cls, name: str, **overrides) -> "E3FlowConfig":
         """'paper' or 'cpu' network sizes; any field can be overridden (``method="ddpm"``...)."""
         return cls(network=NetworkConfig.preset(name), **overrides)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "E3FlowConfig":
-        return cls(**checked_fields(cls, d))

@@ -17,7 +17,7 @@ import h5py
 import numpy as np
 import torch
 
-from e3flow.policy import OBS_KEYS
+from contract.observation import OBS_KEYS
 
 
 @contextlib.contextmanager

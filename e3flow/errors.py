@@ -76,3 +76,15 @@ def checked_fields(cls, d: dict) -> dict:
             hint = getattr(hints[name], "__name__", None) or str(hints[name])
             raise ValueError(f"{cls.__name__}.{name} must be {hint}, got {value!r}")
     return d
+
+
+class DictConfig:
+    """``to_dict`` / ``from_dict`` of a config dataclass: a JSON-ready dict, and back with every field checked
+    (:func:`checked_fields`)."""
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict):
+        return cls(**checked_fields(cls, d))

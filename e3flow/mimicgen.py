@@ -110,7 +110,7 @@ def to_robosuite_action(action10: np.ndarray) -> np.ndarray:
     import robosuite.utils.transform_utils as T
     import torch
 
-    from deploy.ik import action_to_matrix
+    from contract.actions import action_to_matrix
 
     R = action_to_matrix(torch.as_tensor(action10, dtype=torch.float64)).numpy()[:3, :3]
     return np.concatenate([action10[:3], T.quat2axisangle(T.mat2quat(R)), [action10[9]]])
@@ -118,7 +118,7 @@ def to_robosuite_action(action10: np.ndarray) -> np.ndarray:
 
 def convert_demo(env, model_file: str, states: np.ndarray, actions: np.ndarray, cameras) -> dict:
     """One demo -> arrays of the training layout."""
-    from e3flow.policy import OBS_KEYS
+    from contract.observation import OBS_KEYS
 
     frames = {k: [] for k in OBS_KEYS}
     absolute = []

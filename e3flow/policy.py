@@ -11,8 +11,6 @@ Actions are absolute world-frame TCP poses: position (3), rotation columns 1 and
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import time
 from collections import deque
 from pathlib import Path
@@ -22,14 +20,14 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from contract.actions import ACTION_DIM, ACTION_PARTS, gram_schmidt
+from contract.observation import ObservationHistory
+from contract.rotations import quat_xyzw_to_matrix
 from e3flow.config import E3FlowConfig
+from e3flow.files import atomic_write
 from e3flow.generative import make_method
 from e3flow.model.network import E3FlowNetwork
-from e3flow.model.proprio import action_to_irreps, irreps_to_action, quat_xyzw_to_matrix
-
-OBS_KEYS = ("point_cloud", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
-ACTION_DIM = 10
-ACTION_PARTS = {"position": slice(0, 3), "rotation": slice(3, 9), "gripper": slice(9, 10)}
+from e3flow.model.proprio import action_to_irreps, irreps_to_action
 
 
 class Normalizer(nn.Module):
@@ -99,14 +97,6 @@ class Normalizer(nn.Module):
     def unnormalize_action(self, x: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
         pos = x[..., :3] * self.pos_scale + center[:, None]
         return torch.cat([pos, gram_schmidt(x[..., 3:9]), self._affine("action_gripper", x[..., 9:], inverse=True)], -1)
-
-
-def gram_schmidt(cols: torch.Tensor) -> torch.Tensor:
-    """Two rotation columns (..., 6), possibly noisy -> the orthonormalised pair (..., 6)."""
-    a, b = cols[..., :3], cols[..., 3:]
-    c1 = a / a.norm(dim=-1, keepdim=True)
-    b = b - (c1 * b).sum(-1, keepdim=True) * c1
-    return torch.cat([c1, b / b.norm(dim=-1, keepdim=True)], -1)
 
 
 def validate_observation(obs: dict, cfg: E3FlowConfig, needs_image: bool) -> None:
@@ -204,18 +194,15 @@ class E3FlowPolicy(nn.Module):
 
     def reset(self) -> None:
         """Clear the observation and action queues (call at every episode start)."""
-        self._obs_queue: deque = deque(maxlen=self.config.n_obs_steps)
+        self._obs_history = ObservationHistory(self.config.n_obs_steps)
         self._action_queue: deque = deque()
 
     @torch.inference_mode()
     def select_action(self, obs: dict) -> torch.Tensor:
         """One step at a time: obs str -> (B, *) -> action (B, 10); a new chunk when the queue runs dry."""
-        self._obs_queue.append(obs)
-        while len(self._obs_queue) < self.config.n_obs_steps:  # the first step fills the history
-            self._obs_queue.appendleft(obs)
+        self._obs_history.push(obs)
         if not self._action_queue:
-            stacked = {k: torch.stack([o[k] for o in self._obs_queue], 1) for k in obs}
-            self._action_queue.extend(self.predict_action(stacked)["action"].unbind(1))
+            self._action_queue.extend(self.predict_action(self._obs_history.stacked())["action"].unbind(1))
         return self._action_queue.popleft()
 
     # ---- training ----------------------------------------------------------------------------------------
@@ -269,13 +256,3 @@ class E3FlowPolicy(nn.Module):
         policy.load_state_dict(state)
         return policy.eval()
 
-
-def atomic_write(target: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=target.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, target)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from contract.observation import OBS_KEYS  # the policy's observation keys are the file's obs datasets
 from e3flow.errors import UserError, add_debug_argument, run_main
-from e3flow.policy import OBS_KEYS  # the policy's observation keys are the file's obs datasets
 from e3flow.train import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id
 from envs.tasks import TASKS_REVISION
 

@@ -14,6 +14,8 @@ import cv2
 import fpsample
 import numpy as np
 
+from contract.rotations import matrix_to_quat_xyzw
+
 N_POINTS = 1024
 IMAGE_SIZE = 84
 #: workspace box in the world frame (m): in front of the robot, above the table top (z = 0), below the camera
@@ -77,15 +79,6 @@ def hand_image(rgb: np.ndarray, size: int = IMAGE_SIZE) -> np.ndarray:
     if s == size:
         return np.ascontiguousarray(crop)
     return cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA)
-
-
-def matrix_to_quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Rotation matrix (3, 3) -> unit quaternion xyzw with w >= 0."""
-    import torch
-
-    from e3flow.model.proprio import matrix_to_quat_xyzw as to_quat
-
-    return to_quat(torch.as_tensor(R, dtype=torch.float64)).numpy()
 
 
 def policy_observation(head_rgb, head_depth_mm, K, cam_to_world, hand_rgb, tcp_pose, gripper_qpos,

@@ -28,7 +28,8 @@ from mani_skill.utils import sapien_utils
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SimConfig
 
-from deploy.ik import PiperIK, action_to_matrix
+from contract.actions import action_to_matrix
+from deploy.ik import PiperIK
 from deploy.smoothing import TICK, Smoother
 from envs.observation import policy_observation
 from envs.piper import FINGER_OPEN, READY_QPOS
@@ -141,6 +142,11 @@ class PiperTwinEnv(BaseEnv):
         if not result.ok:
             self.ik_failures.append((int(self._elapsed_steps[0]), result.message))
         return np.concatenate([self._joint_target, [a[9]]]).astype(np.float32)
+
+    @property
+    def joint_target(self) -> np.ndarray | None:
+        """The arm's joint target now (6,), a copy: what the next pose action is solved from (None before reset)."""
+        return None if self._joint_target is None else self._joint_target.copy()
 
     @property
     def ticks_per_step(self) -> int:

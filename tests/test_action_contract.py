@@ -5,7 +5,7 @@ import numpy as np
 import torch
 from e3nn import o3
 
-from deploy.ik import action_to_matrix, matrix_to_action
+from contract.actions import action_to_matrix, matrix_to_action
 
 
 def rotations_and_positions(n=4):

@@ -16,7 +16,8 @@ import torch
 
 import envs  # noqa: F401
 from deploy.backends import PiperSDKBackend, TwinBackend
-from deploy.ik import PiperIK, matrix_to_action
+from contract.actions import matrix_to_action
+from deploy.ik import PiperIK
 from deploy.loop import PARK_TOLERANCE, DeployLoop, SimClock, WallClock
 from deploy.safety import SafetyLayer, SafetyLimits
 from deploy.sim_arm import SimulatedPiper

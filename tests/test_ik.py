@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from deploy.ik import PiperIK, matrix_to_action
+from contract.actions import matrix_to_action
+from deploy.ik import PiperIK
 from envs.piper import READY_QPOS
 
 

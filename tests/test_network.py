@@ -8,6 +8,7 @@ import pytest
 import torch
 from e3nn import o3
 
+from contract.rotations import quat_xyzw_to_matrix
 from e3flow.model.fusion import Fusion
 from e3flow.model.image_encoder import ResNet18
 from e3flow.model.irreps import (
@@ -21,7 +22,7 @@ from e3flow.model.irreps import (
 )
 from e3flow.model.network import E3FlowNetwork, NetworkConfig
 from e3flow.model.point_encoder import PointCloudEncoder, SO2Linear, farthest_point_sampling, knn
-from e3flow.model.proprio import action_to_irreps, irreps_to_action, proprio_to_irreps, quat_xyzw_to_matrix
+from e3flow.model.proprio import action_to_irreps, irreps_to_action, proprio_to_irreps
 from e3flow.model.unet import EFiLM, SphericalTemporalUNet
 
 LMAX = 2

@@ -9,7 +9,7 @@ from e3nn import o3
 from e3flow import E3FlowConfig, E3FlowPolicy
 from e3flow.config import METHODS
 from e3flow.model.network import NetworkConfig
-from e3flow.model.proprio import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from contract.rotations import matrix_to_quat_xyzw, quat_xyzw_to_matrix
 
 TINY = dict(encoder_channels=(4, 8, 8, 8, 8), encoder_points=(48, 24, 12, 8, 4), visual_dim=8, knn_k=6,
             radial_basis=8, image_width=4, image_dim=8, unet_down_dims=(8, 12, 16), time_dim=8)

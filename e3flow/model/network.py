@@ -14,12 +14,12 @@ together changes nothing.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
-from e3flow.errors import checked_fields
+from e3flow.errors import DictConfig
 from e3flow.model.fusion import FUSION_MODES, Fusion
 from e3flow.model.image_encoder import ResNet18
 from e3flow.model.point_encoder import PointCloudEncoder
@@ -37,7 +37,7 @@ PRESETS = {
 
 
 @dataclass
-class NetworkConfig:
+class NetworkConfig(DictConfig):
     """Sizes of the E3Flow network. Variants (fusion, widths) are values here, never code copies."""
 
     lmax: int = 2
@@ -89,13 +89,6 @@ class NetworkConfig:
         if name not in PRESETS:
             raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
         return cls(**{**PRESETS[name], **overrides})
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "NetworkConfig":
-        return cls(**checked_fields(cls, d))
 
 
 class E3FlowNetwork(nn.Module):
