@@ -11,9 +11,9 @@ import time
 import numpy as np
 import torch
 
-from deploy.ik import PiperIK
-from deploy.smoothing import TICK, Smoother
-from envs.piper import READY_QPOS
+from robots.piper import READY_QPOS
+from robots.piper.kinematics import PiperIK
+from robots.piper.smoothing import TICK, Smoother
 
 
 def main() -> None:

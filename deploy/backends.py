@@ -41,7 +41,7 @@ class PiperSDKBackend:
         self.piper = None
 
     def connect(self) -> None:
-        from piper_sdk import C_PiperInterface_V2
+        from piper_sdk import C_PiperInterface_V2  # the optional hardware extra: imported only to drive the arm
 
         if self.virtual:
             self.piper = C_PiperInterface_V2(self.can_name, judge_flag=False, can_auto_init=False)

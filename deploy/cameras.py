@@ -1,5 +1,6 @@
 """The real rig's cameras through pyrealsense2: the head D435 (RGB-D, depth aligned to colour) and the wrist
-D435 (RGB), turned into the policy observation by the same function the twin uses (envs/observation.py).
+D435 (RGB). ``deploy/run_piper.py`` turns their frames into the policy observation with the function the twin
+uses (envs/observation.py).
 
 Camera file (JSON):
 
@@ -36,7 +37,7 @@ def load_camera_file(path: str | Path) -> dict:
 
 class RealSenseRig:
     def __init__(self, cfg: dict):
-        import pyrealsense2 as rs
+        import pyrealsense2 as rs  # the optional hardware extra: imported only where a rig is opened
 
         self.rs, self.cfg = rs, cfg
         w, h, fps = cfg.get("width", 640), cfg.get("height", 480), cfg.get("fps", 30)
@@ -71,23 +72,3 @@ class RealSenseRig:
         depth = (np.asanyarray(fs.get_depth_frame().get_data()) * self.depth_scale_mm).astype(np.uint16)
         hand = np.asanyarray(self.hand.wait_for_frames(timeout_ms=1000).get_color_frame().get_data()).copy()
         return rgb, depth, hand
-
-    def observer(self, backend):
-        """observe() for the deploy loop: cameras + the arm's measured joints -> the policy observation."""
-        import torch
-
-        from deploy.ik import PiperIK
-        from e3flow.evaluate import to_policy_obs
-        from envs.observation import policy_observation
-
-        ik = PiperIK()
-
-        def observe():
-            rgb, depth, hand = self.frames()
-            s = backend.state()
-            obs = policy_observation(head_rgb=rgb, head_depth_mm=depth, K=self.K,
-                                     cam_to_world=self.cfg["head"]["cam_to_base"], hand_rgb=hand,
-                                     tcp_pose=ik.forward(s.q), gripper_qpos=np.array([s.finger, s.finger]))
-            return to_policy_obs({k: torch.from_numpy(v)[None] for k, v in obs.items()})
-
-        return observe

@@ -30,10 +30,10 @@ import torch
 from contract.actions import action_to_matrix
 from contract.observation import ObservationHistory
 from deploy.backends import ArmState
-from deploy.ik import PiperIK
 from deploy.safety import SafetyError, SafetyLayer, SafetyLimits
-from deploy.smoothing import TICK, Smoother
 from robots.piper import FINGER_OPEN, FINGER_SQUEEZE, READY_QPOS
+from robots.piper.kinematics import PiperIK
+from robots.piper.smoothing import TICK, Smoother
 
 CONTROL_HZ = 10
 TICKS_PER_STEP = round(1 / (CONTROL_HZ * TICK))  # 20

@@ -20,7 +20,21 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
 
-from e3flow.errors import add_debug_argument, run_main  # noqa: E402  (after the path)
+import gymnasium as gym  # noqa: E402  (after the path)
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import envs  # noqa: E402,F401  (Vulkan driver, registrations)
+from contract.observation import to_policy_obs  # noqa: E402
+from deploy.backends import PiperSDKBackend, TwinBackend  # noqa: E402
+from deploy.cameras import RealSenseRig  # noqa: E402
+from deploy.loop import DeployLoop, SimClock, WallClock  # noqa: E402
+from e3flow.cli import checkpoint_folder  # noqa: E402
+from e3flow.errors import add_debug_argument, run_main  # noqa: E402
+from e3flow.policy import E3FlowPolicy  # noqa: E402
+from envs.observation import policy_observation  # noqa: E402
+from robots.piper import READY_QPOS  # noqa: E402
+from robots.piper.kinematics import PiperIK  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,10 +56,6 @@ def build_parser() -> argparse.ArgumentParser:
 def twin_observer(env, sync_to=None):
     """The policy observation from the twin; with ``sync_to`` (a backend) the twin's robot is first set to that
     arm's measured joints, so its cameras see the arm where it is."""
-    import torch
-
-    from e3flow.evaluate import to_policy_obs
-
     u = env.unwrapped
 
     def observe():
@@ -57,20 +67,24 @@ def twin_observer(env, sync_to=None):
     return observe
 
 
+def rig_observer(rig: RealSenseRig, backend):
+    """The policy observation from the real rig: its cameras and the arm's measured joints (the tcp pose by FK),
+    through the twin's observation function."""
+    ik = PiperIK()
+
+    def observe():
+        rgb, depth, hand = rig.frames()
+        s = backend.state()
+        obs = policy_observation(head_rgb=rgb, head_depth_mm=depth, K=rig.K, cam_to_world=rig.cfg["head"]["cam_to_base"],
+                                 hand_rgb=hand, tcp_pose=ik.forward(s.q), gripper_qpos=np.array([s.finger, s.finger]))
+        return to_policy_obs({k: torch.from_numpy(v)[None] for k, v in obs.items()})
+
+    return observe
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from e3flow.cli import checkpoint_folder
-
     folder = checkpoint_folder(args.checkpoint)
-    import gymnasium as gym
-    import numpy as np
-    import torch
-
-    import envs  # noqa: F401  (Vulkan driver, registrations)
-    from deploy.backends import PiperSDKBackend, TwinBackend
-    from deploy.loop import DeployLoop, SimClock, WallClock
-    from e3flow.policy import E3FlowPolicy
-
     torch.set_num_threads(1)
     policy = E3FlowPolicy.from_pretrained(folder).eval()
     n_obs = policy.config.n_obs_steps
@@ -84,8 +98,7 @@ def main(argv: list[str] | None = None) -> int:
                           base_from_world=np.linalg.inv(u.base_pose.to_transformation_matrix()),
                           is_success=lambda: bool(u.evaluate()["success"][0]))
     elif args.dry_run:
-        from deploy.sim_arm import SimulatedPiper
-        from envs.piper import READY_QPOS
+        from deploy.sim_arm import SimulatedPiper  # needs python-can, of the optional hardware extra
 
         channel = "piper_dry_run"
         arm = SimulatedPiper(channel, READY_QPOS)
@@ -94,14 +107,12 @@ def main(argv: list[str] | None = None) -> int:
         backend = PiperSDKBackend(channel, virtual=True)
         loop = DeployLoop(policy, backend, twin_observer(env, sync_to=backend), clock=WallClock(), n_obs_steps=n_obs)
     else:
-        from deploy.cameras import RealSenseRig
-
         if args.cameras is None:
             raise SystemExit("the real arm needs --cameras FILE (serials and the head camera's extrinsic)")
         confirm_real_arm(args)
         backend = PiperSDKBackend(args.can)
         rig = RealSenseRig.from_file(args.cameras)
-        loop = DeployLoop(policy, backend, rig.observer(backend), clock=WallClock(), n_obs_steps=n_obs)
+        loop = DeployLoop(policy, backend, rig_observer(rig, backend), clock=WallClock(), n_obs_steps=n_obs)
     try:
         result = loop.run(args.max_steps)
     finally:

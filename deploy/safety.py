@@ -14,11 +14,12 @@ only then disables the motors.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
-from collections import deque
-
 import numpy as np
+
+from robots.piper.kinematics import PiperIK
 
 
 class SafetyError(RuntimeError):
@@ -54,8 +55,6 @@ class SafetyLayer:
     @classmethod
     def for_piper(cls, margin: float = 0.0, ik=None, **overrides) -> "SafetyLayer":
         """Limits from the PIPER URDF; ``ik`` (a PiperIK) lends its chain for the tcp check."""
-        from deploy.ik import PiperIK
-
         ik = ik or PiperIK()
         lo, hi = ik.limits.numpy().T
         limits = SafetyLimits(tuple(lo + margin), tuple(hi - margin), **overrides)

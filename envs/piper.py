@@ -18,7 +18,7 @@ from mani_skill.agents.registration import register_agent
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import common
 
-from robots.piper import FINGER_OPEN, FINGER_SQUEEZE, PIPER_DIR, READY_QPOS, ZERO_QPOS  # noqa: F401 (re-exported)
+from robots.piper import FINGER_OPEN, FINGER_SQUEEZE, PIPER_DIR, READY_QPOS, ZERO_QPOS
 
 ARM_JOINTS = [f"joint{i}" for i in range(1, 7)]
 GRIPPER_JOINTS = ["finger_left_joint", "finger_right_joint"]

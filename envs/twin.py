@@ -7,7 +7,7 @@ actions are in the world frame.
 
 Actions (``action_mode``): ``"pose"`` (default) is the policy's 10-D absolute TCP pose [position, rotation
 column 1, column 2, per-finger opening in m], executed like on the real arm: the deploy layer's IK
-(deploy/ik.py, seeded from the current joint target) and its ruckig smoother (deploy/smoothing.py, 200 Hz,
+(robots/piper/kinematics.py, seeded from the current joint target) and its ruckig smoother (robots/piper/smoothing.py, 200 Hz,
 the same limits), whose trajectory sets the joint drive targets of every physics step. ``"joint"`` is the
 agent's ``pd_joint_pos`` (6 joints + gripper); a caller that smooths itself (the deploy loop's TwinBackend) hands
 the 200 Hz trajectory of the coming step to :meth:`PiperTwinEnv.follow_ticks`. The environment steps at 10 Hz
@@ -29,10 +29,10 @@ from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SimConfig
 
 from contract.actions import action_to_matrix
-from deploy.ik import PiperIK
-from deploy.smoothing import TICK, Smoother
 from envs.observation import policy_observation
-from envs.piper import FINGER_OPEN, READY_QPOS
+from robots.piper import FINGER_OPEN, READY_QPOS
+from robots.piper.kinematics import PiperIK
+from robots.piper.smoothing import TICK, Smoother
 
 #: RealSense D435 colour stream at 640x480 (fx = fy = 606, principal point at the centre), rendered at 1/4 scale
 HEAD_SIZE = (160, 120)

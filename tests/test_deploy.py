@@ -15,14 +15,14 @@ import pytest
 import torch
 
 import envs  # noqa: F401
-from deploy.backends import PiperSDKBackend, TwinBackend
 from contract.actions import matrix_to_action
-from deploy.ik import PiperIK
+from deploy.backends import PiperSDKBackend, TwinBackend
 from deploy.loop import PARK_TOLERANCE, DeployLoop, SimClock, WallClock
 from deploy.safety import SafetyLayer, SafetyLimits
 from deploy.sim_arm import SimulatedPiper
 from envs.experts import run_expert
 from robots.piper import FINGER_OPEN, FINGER_SQUEEZE, READY_QPOS
+from robots.piper.kinematics import PiperIK
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,12 +1,12 @@
-"""deploy/ik.py: FK of the IK solution reproduces random reachable chunks; bad chunks are reported, not executed."""
+"""robots/piper/kinematics.py: FK of the IK solution reproduces random reachable chunks; bad chunks are reported, not executed."""
 
 import numpy as np
 import pytest
 import torch
 
 from contract.actions import matrix_to_action
-from deploy.ik import PiperIK
-from envs.piper import READY_QPOS
+from robots.piper import READY_QPOS
+from robots.piper.kinematics import PiperIK
 
 
 def test_round_trip_over_random_reachable_chunks():

@@ -93,7 +93,7 @@ from mani_skill.envs.sapien_env import BaseEnv  # noqa: E402
 from mani_skill.utils.building.ground import build_ground  # noqa: E402
 from mani_skill.utils.registration import register_env  # noqa: E402
 
-from envs.piper import FINGER_OPEN, READY_QPOS  # noqa: E402
+from robots.piper import FINGER_OPEN, READY_QPOS  # noqa: E402
 
 CUBE = 0.03
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from deploy.safety import SafetyError, SafetyLayer
-from envs.piper import READY_QPOS
+from robots.piper import READY_QPOS
 
 
 @pytest.fixture()

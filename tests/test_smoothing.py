@@ -4,7 +4,7 @@ waypoints monotonically, never leaves the range of the waypoints, and ends on ta
 import numpy as np
 import pytest
 
-from deploy.smoothing import TICK, JointLimits, Smoother
+from robots.piper.smoothing import TICK, JointLimits, Smoother
 
 
 def finite_differences(q: np.ndarray, q0: np.ndarray):

@@ -7,6 +7,7 @@ import torch
 
 import envs  # noqa: F401
 from envs.observation import build_point_cloud, depth_to_points, hand_image
+from robots.piper.smoothing import JointLimits
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +68,6 @@ def test_pose_actions_move_the_tcp_there(env):
 
 def test_pose_actions_follow_the_deploy_smoother(env, monkeypatch):
     """A pose far from the arm is not jumped to: IK -> ruckig at 200 Hz sets every physics step's drive target."""
-    from deploy.smoothing import JointLimits
-
     env.reset(seed=2)
     u = env.unwrapped
     arm = u.agent.controller.controllers["arm"]
