@@ -418,8 +418,7 @@ ATTEMPTS = 3  # picks of one object: a grasp that lost it is tried again from wh
 
 def on_board(u, p_world: np.ndarray) -> bool:
     """Whether a point (an object's centre) is over the inclined board and within 5 cm of its surface."""
-    from envs.tasks.common import SLOPE_HALF
-
+    SLOPE_HALF = u.SLOPE_HALF
     p = (np.linalg.inv(u.base_pose.to_transformation_matrix()) @ np.r_[p_world, 1.0])[:3]
     local = u.slope_R.T @ (p - u.slope_p)
     return bool(np.all(np.abs(local[:2]) <= np.add(SLOPE_HALF[:2], 0.01)) and 0 < local[2] - SLOPE_HALF[2] < 0.05)
@@ -457,9 +456,8 @@ def closing_axis(R: np.ndarray, normal: np.ndarray, tilt: np.ndarray, axes=(0, 1
 
 def stack_blocks_expert(env) -> Iterator[np.ndarray]:
     """StackBlocks-v1: the red block from the slope to a free spot on the table, then the green one onto it."""
-    from envs.tasks.stack_blocks import BLOCK
-
     u = env.unwrapped
+    BLOCK = u.BLOCK
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]  # the table's normal
     red, green = (np.linalg.inv(tilt) @ T for T in u.block_poses())
@@ -479,9 +477,8 @@ def toy_grasp(env) -> tuple[np.ndarray, np.ndarray, list | None]:
     """lying_grasp for the toy where it lies now: across its body, clear of the head; where that axis runs down a
     steep board (no turn about it brings the tool within GRASP_LEAN_DEG of vertical), along the body instead,
     from its back to the head's far side (57 mm), the fingers centred on that span."""
-    from envs.tasks.storing_toys import TOY_BODY, TOY_HEAD
-
     u = env.unwrapped
+    TOY_BODY, TOY_HEAD = u.TOY_BODY, u.TOY_HEAD
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]
     pose = actor_matrix(u.toy)
@@ -494,9 +491,8 @@ def toy_grasp(env) -> tuple[np.ndarray, np.ndarray, list | None]:
 
 def storing_toys_expert(env) -> Iterator[np.ndarray]:
     """StoringToys-v1: the toy from the slope into the bowl, let go just above the bowl's floor."""
-    from envs.tasks.storing_toys import BOWL_FLOOR, BOWL_H, TOY_BODY
-
     u = env.unwrapped
+    BOWL_FLOOR, BOWL_H, TOY_BODY = u.BOWL_FLOOR, u.BOWL_H, u.TOY_BODY
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]
     target = (tilt @ np.r_[u.bowl_p, 1.0])[:3] + up * (BOWL_FLOOR + TOY_BODY[2] + 0.01)  # let go above the floor
@@ -538,9 +534,8 @@ def nearest_quarter_turn(R_slot: np.ndarray, up: np.ndarray):
 def assembly_expert(env) -> Iterator[np.ndarray]:
     """Assembly-v1: each peg picked from above near its top and lowered into its slot, upright, squared to the
     square slot."""
-    from envs.tasks.assembly import PEG_HALF_H
-
     u = env.unwrapped
+    PEG_HALF_H = u.PEG_HALF_H
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]
     for name, peg in u.pegs.items():
@@ -597,9 +592,8 @@ def bottle_place_expert(env) -> Iterator[np.ndarray]:
     and which the arm reaches only up to about 30 cm out. So: if the bottom does not point outwards, or the
     pinch is out of reach where the bottle lies, first move the lying bottle (move_bottle); then the leaning
     pinch, and set it down upright on the mat."""
-    from envs.tasks.bottle_place import BODY_HALF, MAT_HALF
-
     u = env.unwrapped
+    BODY_HALF, MAT_HALF = u.BODY_HALF, u.MAT_HALF
     tilt = u.base_pose.to_transformation_matrix()
     up = tilt[:3, 2]
     B = actor_matrix(u.bottle)

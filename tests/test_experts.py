@@ -11,7 +11,9 @@ import envs  # noqa: F401
 from envs.experts import (GRASP_LEAN_DEG, _angle, align_axis, align_to, faces_down, frame, lying_grasp, on_board, rotation,
                           turn_towards)
 from envs.tasks.common import actor_matrix, rot_z, set_actor
-from envs.tasks.stack_blocks import BLOCK
+from envs.tasks.stack_blocks import StackBlocksEnv
+
+BLOCK = StackBlocksEnv.BLOCK
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -117,7 +119,6 @@ def test_the_toy_is_closed_on_along_its_body_where_across_runs_down_a_steep_boar
     60 deg, so the fingers close along the body (back to head) instead, the tool within GRASP_LEAN_DEG."""
     from envs.experts import toy_grasp
     from envs.tasks.common import against_stop
-    from envs.tasks.storing_toys import TOY_BODY, TOY_CLEAR_OF_STOP
 
     env = gym.make("StoringToys-v1", obs_mode="state")
     try:
@@ -125,7 +126,7 @@ def test_the_toy_is_closed_on_along_its_body_where_across_runs_down_a_steep_boar
             env.reset(seed=0, options={"slope_deg": 60.0})
             u = env.unwrapped
             up = u.base_pose.to_transformation_matrix()[:3, 2]
-            p = against_stop(u.slope_R, u.slope_p, TOY_CLEAR_OF_STOP, TOY_BODY[2], 0.0)
+            p = against_stop(u.slope_R, u.slope_p, u.TOY_CLEAR_OF_STOP, u.TOY_BODY[2], 0.0)
             set_actor(u, u.toy, p, u.slope_R @ rot_z(spin))
             toy = actor_matrix(u.toy)
             T, approach, joints = toy_grasp(env)

@@ -40,24 +40,16 @@ def solve_by_hand(env) -> None:
     u = env.unwrapped
     name = u.spec.id
     if name == "StackBlocks-v1":
-        from envs.tasks.stack_blocks import BLOCK
-
-        set_actor(u, u.blocks[0], [0.22, 0.15, BLOCK / 2 + 1e-3], np.eye(3))
-        set_actor(u, u.blocks[1], [0.22, 0.15, 1.5 * BLOCK + 2e-3], rot_z(0.3))
+        set_actor(u, u.blocks[0], [0.22, 0.15, u.BLOCK / 2 + 1e-3], np.eye(3))
+        set_actor(u, u.blocks[1], [0.22, 0.15, 1.5 * u.BLOCK + 2e-3], rot_z(0.3))
     elif name == "StoringToys-v1":
-        from envs.tasks.storing_toys import BOWL_FLOOR, TOY_BODY
-
-        set_actor(u, u.toy, u.bowl_p + [0, 0, BOWL_FLOOR + TOY_BODY[2] + 1e-3], rot_z(1.0))
+        set_actor(u, u.toy, u.bowl_p + [0, 0, u.BOWL_FLOOR + u.TOY_BODY[2] + 1e-3], rot_z(1.0))
     elif name == "BottlePlace-v1":
-        from envs.tasks.bottle_place import BODY_HALF, MAT_HALF
-
-        set_actor(u, u.bottle, u.mat_p + [0, 0, 2 * MAT_HALF[2] + BODY_HALF + 1e-3], rot_z(0.5))
+        set_actor(u, u.bottle, u.mat_p + [0, 0, 2 * u.MAT_HALF[2] + u.BODY_HALF + 1e-3], rot_z(0.5))
     elif name == "Assembly-v1":
-        from envs.tasks.assembly import PEG_HALF_H
-
         for peg_name, peg in u.pegs.items():
             slot = table_xy(u, u.slot_matrix(peg_name)[:3, 3])
-            set_actor(u, peg, slot + [0, 0, PEG_HALF_H + 1e-3], rot_z(u.board_yaw))
+            set_actor(u, peg, slot + [0, 0, u.PEG_HALF_H + 1e-3], rot_z(u.board_yaw))
 
 
 def test_observation_is_the_policys_and_inside_the_workspace(env):
@@ -94,14 +86,12 @@ def test_bottle_upside_down_on_the_mat_fails():
     try:
         env.reset(seed=0)
         u = env.unwrapped
-        from envs.tasks.bottle_place import BODY_HALF, MAT_HALF, PARTS
-
-        cap_top = PARTS[-1][1] + PARTS[-1][2]
-        set_actor(u, u.bottle, u.mat_p + [0, 0, 2 * MAT_HALF[2] + cap_top + 1e-3], rot_y(math.pi))
+        cap_top = u.PARTS[-1][1] + u.PARTS[-1][2]
+        set_actor(u, u.bottle, u.mat_p + [0, 0, 2 * u.MAT_HALF[2] + cap_top + 1e-3], rot_y(math.pi))
         info = hold_still(env, 10)
         bottom, axis = u.bottom_on_mat()
         assert axis[2] < -0.95 and not bool(info["success"][0])  # it stands on its cap: not upright
-        set_actor(u, u.bottle, u.mat_p + [0, 0, 2 * MAT_HALF[2] + BODY_HALF + 1e-3], np.eye(3))
+        set_actor(u, u.bottle, u.mat_p + [0, 0, 2 * u.MAT_HALF[2] + u.BODY_HALF + 1e-3], np.eye(3))
         assert bool(hold_still(env, 10)["success"][0])
     finally:
         env.close()
@@ -112,14 +102,12 @@ def test_assembly_needs_both_pegs_in_their_own_slots():
     try:
         env.reset(seed=0)
         u = env.unwrapped
-        from envs.tasks.assembly import PEG_HALF_H
-
         slot = table_xy(u, u.slot_matrix("cylinder")[:3, 3])
-        set_actor(u, u.pegs["cylinder"], slot + [0, 0, PEG_HALF_H + 1e-3], np.eye(3))
+        set_actor(u, u.pegs["cylinder"], slot + [0, 0, u.PEG_HALF_H + 1e-3], np.eye(3))
         info = hold_still(env, 10)
         assert int(info["inserted"][0]) == 1 and not bool(info["success"][0])
         # the cuboid in the round slot does not count (it does not fit: it rests on the rim)
-        set_actor(u, u.pegs["cylinder"], [0.2, 0.2, PEG_HALF_H + 1e-3], np.eye(3))
+        set_actor(u, u.pegs["cylinder"], [0.2, 0.2, u.PEG_HALF_H + 1e-3], np.eye(3))
         set_actor(u, u.pegs["cuboid"], slot + [0, 0, 0.05], rot_z(u.board_yaw))
         info = hold_still(env, 15)
         assert int(info["inserted"][0]) == 0

@@ -1,5 +1,19 @@
-"""BottlePlace-v1: an irregular bottle (a flat flask: it lies on a wide face instead of rolling away) lies on the
-table in a random orientation; success only when it stands upright (bottom down) on the mat."""
+"""BottlePlace-v1.
+
+**Task Description:**
+An irregular bottle (a flat flask: it lies on a wide face instead of rolling away) lies on the table in a random
+orientation; stand it upright (bottom down) on the mat.
+
+**Randomizations:**
+- the side of the centre line the bottle lies on (the mat lies on the other); its centre within 4 cm (x and y)
+  of (0.3, +-0.09) m, its heading (a full turn) and the wide face it lies on (the label up or down)
+- the mat's centre within 3 cm (x and y) of (0.27, -+0.12) m, its yaw within +-0.3 rad
+
+**Success Conditions:**
+- the bottle's axis is within 10 deg of the mat's normal, bottom down (standing on its cap fails)
+- the bottom's centre is on the mat, 5 mm inside its edges, and within 6 mm of its top
+- the bottle is released and moves slower than 0.05 m/s
+"""
 
 from __future__ import annotations
 
@@ -13,44 +27,45 @@ from mani_skill.utils.registration import register_env
 from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, rot_y, rot_z, set_actor
 from envs.twin import PiperTwinEnv
 
-#: the bottle's frame: z its axis (bottom to cap), origin at the body's centre, bottom at z = -BODY_HALF.
-#: A flat body (half-extents along x, y, z), then round parts: (radius, centre z, half-length) in m
-BODY = (0.022, 0.014, 0.04)
-BODY_HALF = BODY[2]
-PARTS = [(0.013, 0.047, 0.007), (0.009, 0.066, 0.012), (0.0105, 0.081, 0.005)]
-COLOURS = [[0.2, 0.6, 0.85, 1], [0.85, 0.9, 0.95, 1], [0.9, 0.2, 0.2, 1]]
-MAT_HALF = (0.06, 0.06, 0.002)  # m
+COLOURS = [[0.2, 0.6, 0.85, 1], [0.85, 0.9, 0.95, 1], [0.9, 0.2, 0.2, 1]]  # of the bottle's round parts
 
 
 @register_env("BottlePlace-v1", max_episode_steps=400)  # two picks: turn, then stand up
 class BottlePlaceEnv(PiperTwinEnv):
-    """Randomised per episode: the bottle's place (within 4 cm), heading (full turn), the wide face it lies on;
-    the mat on the other side within 3 cm, its yaw."""
+    """The scene and success check of BottlePlace-v1 (the module's docstring); sizes in m."""
+
+    # the bottle's frame: z its axis (bottom to cap), origin at the body's centre, bottom at z = -BODY_HALF.
+    # A flat body (half-extents along x, y, z), then round parts: (radius, centre z, half-length)
+    BODY = (0.022, 0.014, 0.04)
+    BODY_HALF = BODY[2]
+    PARTS = [(0.013, 0.047, 0.007), (0.009, 0.066, 0.012), (0.0105, 0.081, 0.005)]
+    MAT_HALF = (0.06, 0.06, 0.002)
 
     def _load_objects(self, options):
         b = self.scene.create_actor_builder()
-        b.add_box_collision(half_size=BODY, material=GRIP, density=300)
-        b.add_box_visual(half_size=BODY, material=material([0.2, 0.6, 0.85, 1]))
+        b.add_box_collision(half_size=self.BODY, material=GRIP, density=300)
+        b.add_box_visual(half_size=self.BODY, material=material([0.2, 0.6, 0.85, 1]))
         along_z = quat_from_matrix(rot_y(-math.pi / 2))  # SAPIEN cylinders lie along x
-        for (r, zc, half), rgba in zip(PARTS, COLOURS):
+        for (r, zc, half), rgba in zip(self.PARTS, COLOURS):
             pose = sapien.Pose([0, 0, zc], along_z)
             b.add_cylinder_collision(pose, radius=r, half_length=half, material=GRIP, density=300)
             b.add_cylinder_visual(pose, radius=r, half_length=half, material=material(rgba))
         # a label on one wide face, so which face is up shows in the cloud and the wrist image
-        label = sapien.Pose([0, BODY[1], 0])
+        label = sapien.Pose([0, self.BODY[1], 0])
         b.add_box_visual(label, half_size=[0.016, 0.0008, 0.022], material=material([0.95, 0.85, 0.2, 1]))
         b.initial_pose = sapien.Pose([0.3, 0.1, 0.3])
         self.bottle = b.build(name="bottle")
         b = self.scene.create_actor_builder()
-        b.add_box_collision(sapien.Pose([0, 0, MAT_HALF[2]]), half_size=MAT_HALF, material=GRIP)
-        b.add_box_visual(sapien.Pose([0, 0, MAT_HALF[2]]), half_size=MAT_HALF, material=material([0.15, 0.55, 0.3, 1]))
+        on_top = sapien.Pose([0, 0, self.MAT_HALF[2]])
+        b.add_box_collision(on_top, half_size=self.MAT_HALF, material=GRIP)
+        b.add_box_visual(on_top, half_size=self.MAT_HALF, material=material([0.15, 0.55, 0.3, 1]))
         b.initial_pose = sapien.Pose([0.3, -0.12, 0])
         self.mat = b.build_kinematic(name="mat")
 
     def _initialize_objects(self, options):
         rng = self._episode_rng
         side = 1.0 if rng.uniform() < 0.5 else -1.0
-        p = np.array([0.3, 0.09 * side, BODY[1] + 1e-3]) + np.r_[rng.uniform(-0.04, 0.04, 2), 0]
+        p = np.array([0.3, 0.09 * side, self.BODY[1] + 1e-3]) + np.r_[rng.uniform(-0.04, 0.04, 2), 0]
         heading = rng.uniform(-math.pi, math.pi)
         face = math.pi / 2 if rng.uniform() < 0.5 else -math.pi / 2  # label up or down
         # lying: its axis horizontal along the heading, a wide face (normal y) down
@@ -61,12 +76,13 @@ class BottlePlaceEnv(PiperTwinEnv):
     def bottom_on_mat(self) -> np.ndarray:
         """The bottle's bottom centre and axis (bottom -> cap) in the mat's frame."""
         rel = np.linalg.inv(actor_matrix(self.mat)) @ actor_matrix(self.bottle)
-        return rel[:3, 3] - BODY_HALF * rel[:3, 2], rel[:3, 2]
+        return rel[:3, 3] - self.BODY_HALF * rel[:3, 2], rel[:3, 2]
 
     def evaluate(self):
         bottom, axis = self.bottom_on_mat()
         upright = axis[2] > math.cos(math.radians(10))  # upside down has axis[2] near -1
-        on_mat = bool(np.all(np.abs(bottom[:2]) < np.array(MAT_HALF[:2]) - 0.005) and abs(bottom[2] - 2 * MAT_HALF[2]) < 0.006)
+        half = self.MAT_HALF
+        on_mat = bool(np.all(np.abs(bottom[:2]) < np.array(half[:2]) - 0.005) and abs(bottom[2] - 2 * half[2]) < 0.006)
         released = not bool(self.agent.is_grasping(self.bottle)[0])
         still = float(self.bottle.linear_velocity[0].norm()) < 0.05
         return {"success": torch.tensor([bool(upright and on_mat and released and still)]),
