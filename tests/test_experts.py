@@ -8,9 +8,12 @@ import numpy as np
 import pytest
 
 import envs  # noqa: F401
-from envs.experts import (GRASP_LEAN_DEG, _angle, align_axis, align_to, faces_down, frame, lying_grasp, on_board, rotation,
-                          turn_towards)
-from envs.tasks.common import actor_matrix, rot_z, set_actor
+from envs.experts.geometry import align_axis, align_to, angle_deg, frame, rotation, turn_towards
+from envs.experts.grasps import GRASP_LEAN_DEG, lying_grasp, on_board
+from envs.experts.planner import Planner
+from envs.experts.skills import faces_down
+from envs.experts.storing_toys import toy_grasp
+from envs.tasks.common import actor_matrix, against_stop, rot_z, set_actor
 from envs.tasks.stack_blocks import StackBlocksEnv
 
 BLOCK = StackBlocksEnv.BLOCK
@@ -34,7 +37,7 @@ def test_align_axis_is_the_smallest_turn_onto_the_direction(k):
         np.testing.assert_allclose(out @ out.T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(out[:, k], d, atol=1e-12)
         # the turn from R is exactly the angle between its axis k and d: nothing more
-        assert _angle((np.trace(out @ R.T) - 1) / 2) == pytest.approx(_angle(R[:, k] @ d), abs=1e-6)
+        assert angle_deg((np.trace(out @ R.T) - 1) / 2) == pytest.approx(angle_deg(R[:, k] @ d), abs=1e-6)
     R = random_rotations(1, 9)[0]
     np.testing.assert_allclose(align_axis(R, k, -R[:, k])[:, k], -R[:, k], atol=1e-12)  # antiparallel
     np.testing.assert_allclose(align_axis(R, k, R[:, k]), R, atol=1e-12)  # already aligned
@@ -49,7 +52,7 @@ def test_faces_down_turns_a_steep_grasp_back_towards_vertical():
     block = np.eye(4)
     block[:3, :3] = slope
     in_hand = np.linalg.inv(tcp) @ block
-    lean = lambda R: _angle(-(R @ np.linalg.inv(in_hand)[:3, :3])[:, 2] @ UP)
+    lean = lambda R: angle_deg(-(R @ np.linalg.inv(in_hand)[:3, :3])[:, 2] @ UP)
     nearest_up = align_to(slope, UP)
     assert lean(nearest_up) == pytest.approx(90, abs=1e-6)
     options = faces_down(UP)(nearest_up, in_hand)
@@ -76,10 +79,11 @@ def test_a_steep_grasp_turns_about_the_closing_axis_towards_vertical(blocks_env)
         u = env.unwrapped
         up = u.base_pose.to_transformation_matrix()[:3, 2]
         block = actor_matrix(u.blocks[0])
-        assert on_board(u, block[:3, 3])
-        T, approach, joints = lying_grasp(env, u.blocks[0], [BLOCK / 2] * 3)
+        planner = Planner(env)
+        assert on_board(planner, block[:3, 3])
+        T, approach, joints = lying_grasp(planner, u.blocks[0], [BLOCK / 2] * 3)
         assert joints is not None
-        assert _angle(approach @ up) <= GRASP_LEAN_DEG + 1e-6
+        assert angle_deg(approach @ up) <= GRASP_LEAN_DEG + 1e-6
         np.testing.assert_allclose(T[:3, 2], -approach, atol=1e-12)
         assert max(abs(T[:3, 1] @ block[:3, j]) for j in (0, 1)) == pytest.approx(1.0, abs=1e-6)  # float32 poses
         # the planned approach ends at the grasp: forward kinematics of its last joints
@@ -97,9 +101,10 @@ def test_a_block_on_the_table_is_grasped_from_straight_above(blocks_env):
     for _ in range(5):
         env.step(np.concatenate([T_hold[:3, 3], T_hold[:3, 0], T_hold[:3, 1], [0.035]]))
     block = actor_matrix(u.blocks[0])
-    assert not on_board(u, block[:3, 3])
-    T, approach, joints = lying_grasp(env, u.blocks[0], [BLOCK / 2] * 3)
-    assert joints is not None and _angle(approach @ base[:3, 2]) < 1e-6
+    planner = Planner(env)
+    assert not on_board(planner, block[:3, 3])
+    T, approach, joints = lying_grasp(planner, u.blocks[0], [BLOCK / 2] * 3)
+    assert joints is not None and angle_deg(approach @ base[:3, 2]) < 1e-6
     np.testing.assert_allclose(T[:3, 3], block[:3, 3] + 0.006 * base[:3, 2], atol=1e-6)  # float32 poses
 
 
@@ -108,18 +113,15 @@ def test_turn_towards_goes_the_given_share_of_the_way():
     for share in (0.0, 0.25, 0.5, 1.0):
         R = turn_towards(A, B, share)
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
-        whole = _angle((np.trace(B @ A.T) - 1) / 2)
-        assert _angle((np.trace(R @ A.T) - 1) / 2) == pytest.approx(share * whole, abs=1e-5)  # deg; acos near 1
-        assert _angle((np.trace(B @ R.T) - 1) / 2) == pytest.approx((1 - share) * whole, abs=1e-5)
+        whole = angle_deg((np.trace(B @ A.T) - 1) / 2)
+        assert angle_deg((np.trace(R @ A.T) - 1) / 2) == pytest.approx(share * whole, abs=1e-5)  # deg; acos near 1
+        assert angle_deg((np.trace(B @ R.T) - 1) / 2) == pytest.approx((1 - share) * whole, abs=1e-5)
     np.testing.assert_allclose(turn_towards(A, B, 1.0), B, atol=1e-12)
 
 
 def test_the_toy_is_closed_on_along_its_body_where_across_runs_down_a_steep_board():
     """Across the toy's body is the grasp; where that axis runs down a 60 deg board the tool would have to lean
     60 deg, so the fingers close along the body (back to head) instead, the tool within GRASP_LEAN_DEG."""
-    from envs.experts import toy_grasp
-    from envs.tasks.common import against_stop
-
     env = gym.make("StoringToys-v1", obs_mode="state")
     try:
         for spin, axis in ((0.0, 1), (math.pi / 2, 0)):
@@ -129,8 +131,8 @@ def test_the_toy_is_closed_on_along_its_body_where_across_runs_down_a_steep_boar
             p = against_stop(u.slope_R, u.slope_p, u.TOY_CLEAR_OF_STOP, u.TOY_BODY[2], 0.0)
             set_actor(u, u.toy, p, u.slope_R @ rot_z(spin))
             toy = actor_matrix(u.toy)
-            T, approach, joints = toy_grasp(env)
+            T, approach, joints = toy_grasp(Planner(env))
             assert abs(T[:3, 1] @ toy[:3, axis]) == pytest.approx(1.0, abs=1e-6), spin
-            assert joints is not None and _angle(approach @ up) <= GRASP_LEAN_DEG + 1e-6
+            assert joints is not None and angle_deg(approach @ up) <= GRASP_LEAN_DEG + 1e-6
     finally:
         env.close()
