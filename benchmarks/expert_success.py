@@ -13,13 +13,11 @@ import math
 import multiprocessing as mp
 import time
 
-from e3flow.train import TASK_ENVS
-from envs import collect
+from envs import TASK_ENVS, collect
+from envs.experts import run_expert
 
 
 def _run(seed: int) -> tuple[int, bool, int, float | None]:
-    from envs.experts import run_expert
-
     success, actions = run_expert(collect._ENV, seed)
     slope = getattr(collect._ENV.unwrapped, "slope_angle", None)
     return seed, success, len(actions), None if slope is None else math.degrees(slope)

@@ -12,10 +12,13 @@ import argparse
 import json
 import time
 
+import gymnasium as gym
 import numpy as np
 import torch
 
-TASKS = ["StoringToys-v1", "BottlePlace-v1", "StackBlocks-v1", "Assembly-v1"]
+from envs import TASK_ENVS  # importing envs registers the twin tasks
+
+TASKS = list(TASK_ENVS.values())
 
 
 def main() -> None:
@@ -24,10 +27,6 @@ def main() -> None:
     p.add_argument("--tasks", nargs="+", default=TASKS)
     args = p.parse_args()
     torch.set_num_threads(1)
-    import gymnasium as gym
-
-    import envs  # noqa: F401
-
     rows = []
     for task in args.tasks:
         t0 = time.perf_counter()

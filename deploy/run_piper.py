@@ -29,9 +29,9 @@ from contract.observation import to_policy_obs  # noqa: E402
 from deploy.backends import PiperSDKBackend, TwinBackend  # noqa: E402
 from deploy.cameras import RealSenseRig  # noqa: E402
 from deploy.loop import DeployLoop, SimClock, WallClock  # noqa: E402
-from e3flow.cli import checkpoint_folder  # noqa: E402
 from e3flow.errors import add_debug_argument, run_main  # noqa: E402
 from e3flow.policy import E3FlowPolicy  # noqa: E402
+from e3flow.train import checkpoint_folder  # noqa: E402
 from envs.observation import policy_observation  # noqa: E402
 from robots.piper import READY_QPOS  # noqa: E402
 from robots.piper.kinematics import PiperIK  # noqa: E402

@@ -1,6 +1,8 @@
 """E3Flow: an SE(3)-equivariant visuomotor policy trained by rectified flow.
 
-The policy library. The task side (the PIPER twin in ``envs``, deployment in ``deploy``) builds on it.
+The policy library, on top of ``contract`` (observation keys, the 10-D action, rotations). It imports no simulator,
+task or robot backend: the task side (the PIPER twin in ``envs``), deployment (``deploy``) and the applications
+(``apps``: the ``e3flow`` command) build on it (the layers: tests/test_layers.py).
 """
 
 __version__ = "0.1.0"

@@ -22,29 +22,31 @@ import random
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
 
 from e3flow.config import METHODS, E3FlowConfig
 from e3flow.dataset import DemoDataset
-from e3flow.errors import UserError, checked_fields
+from e3flow.errors import DictConfig, UserError
+from e3flow.files import atomic_write
 from e3flow.model.fusion import FUSION_MODES
 from e3flow.model.network import PRESETS
-from e3flow.policy import E3FlowPolicy, atomic_write
+from e3flow.policy import E3FlowPolicy
 
-#: task name (CLI, job, envs/collect.py) -> registered ManiSkill env id of the paper's four real-world tasks
-TASK_ENVS = {"storing_toys": "StoringToys-v1", "bottle_place": "BottlePlace-v1", "stack_blocks": "StackBlocks-v1",
-             "assembly": "Assembly-v1"}
-#: the allowed values of TrainConfig's choice fields (also the CLI's choices)
-CHOICES = {"task": sorted(TASK_ENVS), "preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES}
+#: the allowed values of TrainConfig's choice fields (also the CLI's choices; the task names are the task side's,
+#: checked by the application that evaluates them)
+CHOICES = {"preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES}
 #: fields an existing run may change on resume: when to stop, checkpoint and evaluate, never what is trained
 #: (the method, sizes, data, batches, schedule or seed of the optimizer steps already taken)
 RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes")
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(DictConfig):
     """Every knob of a training run (saved as train_config.json)."""
 
     task: str = "stack_blocks"
@@ -112,7 +114,7 @@ class TrainConfig:
     def from_json(cls, path: Path) -> "TrainConfig":
         """A saved train_config.json, every field checked against its type; errors name the file."""
         try:
-            return cls(**checked_fields(cls, json.loads(Path(path).read_text())))
+            return cls.from_dict(json.loads(Path(path).read_text()))
         except ValueError as e:  # json.JSONDecodeError is one too
             raise ValueError(f"{path}: {e}") from e
 
@@ -132,6 +134,16 @@ class EMA:
             e.lerp_(p, 1 - self.decay)
         for e, b in zip(self.model.buffers(), model.buffers()):
             e.copy_(b)
+
+
+def checkpoint_folder(run: str | Path) -> Path:
+    """A run folder -> its checkpoints/best, else checkpoints/last, else the folder itself (with config.json)."""
+    run = Path(run)
+    folder = next((f for f in (run / "checkpoints" / "best", run / "checkpoints" / "last", run)
+                   if (f / "config.json").is_file()), None)
+    if folder is None:
+        raise UserError(f"--checkpoint {run}: no config.json in it or in its checkpoints/best or checkpoints/last")
+    return folder
 
 
 def cosine_with_warmup(optimizer, warmup: int, total: int):
@@ -161,10 +173,16 @@ def _set_rng_state(state: dict) -> None:
 class Trainer:
     """``Trainer(cfg).train()``. An existing run folder resumes, and only if ``cfg`` keeps its settings (all but
     RESUMABLE); ``new_run=True`` moves an existing run aside (to OUT.old-1, OUT.old-2, ...) and starts afresh.
-    Nothing is written before the settings and the data have been checked."""
+    Nothing is written before the settings and the data have been checked.
 
-    def __init__(self, cfg: TrainConfig, new_run: bool = False):
+    ``evaluate(policy) -> {"success_rate": ...}`` runs every ``cfg.eval_every`` epochs on the EMA policy (the
+    application passes the twin's runner); the best success rate is kept in checkpoints/best."""
+
+    def __init__(self, cfg: TrainConfig, new_run: bool = False, evaluate: Callable[[E3FlowPolicy], dict] | None = None):
+        if cfg.eval_every and evaluate is None:
+            raise ValueError(f"TrainConfig.eval_every = {cfg.eval_every} needs an evaluate callback (Trainer(evaluate=...))")
         self.cfg = cfg
+        self.evaluate = evaluate
         self.out = Path(cfg.out)
         if not new_run:
             self._check_settings()
@@ -178,7 +196,7 @@ class Trainer:
             self._move_old_run_aside()
         self.out.mkdir(parents=True, exist_ok=True)
         atomic_write(self.out / "train_config.json",
-                     lambda f: Path(f).write_text(json.dumps(dataclasses.asdict(cfg), indent=2)))
+                     lambda f: Path(f).write_text(json.dumps(cfg.to_dict(), indent=2)))
         self.steps_per_epoch = math.ceil(len(self.train_set) / cfg.batch_size)
         total = cfg.epochs * self.steps_per_epoch
         self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, betas=cfg.betas,
@@ -249,15 +267,11 @@ class Trainer:
     def tensorboard(self):
         """RUN/tensorboard/: per-step loss, grad norm, lr and the per-epoch records (``tensorboard --logdir RUN``)."""
         if getattr(self, "_tensorboard", None) is None:
-            from torch.utils.tensorboard import SummaryWriter
-
             self._tensorboard = SummaryWriter(str(self.out / "tensorboard"), purge_step=self.step or None)
         return self._tensorboard
 
     # ---- the loop ----------------------------------------------------------------------------------------
     def train(self) -> dict:
-        from tqdm import tqdm
-
         cfg = self.cfg
         t_start, seconds_before = time.monotonic(), self.train_seconds
         if cfg.max_minutes is not None and seconds_before > 60 * cfg.max_minutes:
@@ -305,9 +319,7 @@ class Trainer:
             record = {"epoch": self.epoch, "step": self.step, "loss": float(np.mean(losses)),
                       "lr": self.scheduler.get_last_lr()[0]}
             if finished and cfg.eval_every and self.epoch % cfg.eval_every == 0:
-                from e3flow.evaluate import evaluate
-
-                summary = evaluate(self.ema.model, TASK_ENVS[cfg.task], cfg.eval_episodes, record=0)
+                summary = self.evaluate(self.ema.model)
                 record["eval_success"] = summary["success_rate"]
                 if summary["success_rate"] > self.best:
                     self.best = summary["success_rate"]

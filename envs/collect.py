@@ -24,15 +24,22 @@ import multiprocessing as mp
 import os
 import shutil
 import sys
-import tempfile
 from pathlib import Path
 
+import gymnasium as gym
+import h5py
+import mani_skill
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from contract.observation import OBS_KEYS  # the policy's observation keys are the file's obs datasets
 from e3flow.errors import UserError, add_debug_argument, run_main
-from e3flow.train import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id
+from e3flow.files import atomic_write
+from envs import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id (importing envs registers them)
+from envs.experts import EXPERTS, run_expert
 from envs.tasks import TASKS_REVISION
+from envs.twin import CONTROL_FREQ, HEAD_EYE, HEAD_K, HEAD_SIZE, HEAD_TARGET, SIM_FREQ
 
 FORMAT_VERSION = 1
 MAX_ATTEMPTS_PER_DEMO = 20
@@ -105,10 +112,6 @@ def output_lock(out: Path):
 
 def env_args(task: str, tilt_deg: float) -> dict:
     """What a reader needs to rebuild the environment (robomimic's ``env_args``)."""
-    import mani_skill
-
-    from envs.twin import CONTROL_FREQ, HEAD_EYE, HEAD_K, HEAD_SIZE, HEAD_TARGET, SIM_FREQ
-
     return {"env_name": TASKS[task], "task": task, "type": "maniskill_piper_twin", "format_version": FORMAT_VERSION,
             "env_version": mani_skill.__version__, "tasks_revision": TASKS_REVISION,
             "env_kwargs": {"tilt_deg": tilt_deg, "action_mode": "pose", "control_freq": CONTROL_FREQ,
@@ -125,28 +128,17 @@ _ENV = None
 
 def _init_worker(env_id: str, tilt_deg: float) -> None:
     global _ENV
-    import torch
-
     torch.set_num_threads(1)
-    import gymnasium as gym
-
-    import envs  # noqa: F401  (Vulkan driver, BRDF table, registrations)
-
     _ENV = gym.make(env_id, tilt_deg=tilt_deg)
 
 
 def atomic_savez(path: Path, **arrays) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp.npz")
-    os.close(fd)
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: np.savez(f, **arrays), suffix=".tmp.npz")
 
 
 def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
     """Run the expert from ``seed``; save the episode under parts_dir. Returns (seed, success, steps)."""
     seed, parts_dir = job
-    from envs.experts import run_expert
-
     frames = {k: [] for k in OBS_KEYS}
 
     def record(obs, action):
@@ -192,11 +184,8 @@ def _finished(parts: Path) -> dict[int, bool]:
 def write_dataset(out: Path, episodes: list[tuple[dict, Path]], attempts: int, meta: dict) -> None:
     """Assemble episodes [(demo attrs, .npz with actions and OBS_KEYS)] into OUT (temporary file, then rename);
     shared with the MimicGen converter."""
-    import h5py
 
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=out.name, suffix=".tmp")
-    os.close(fd)
-    try:
+    def write(tmp: str) -> None:
         with h5py.File(tmp, "w") as f:
             data = f.create_group("data")
             total = 0
@@ -218,20 +207,11 @@ def write_dataset(out: Path, episodes: list[tuple[dict, Path]], attempts: int, m
             n_valid = max(1, round(0.1 * len(names))) if len(names) > 1 else 0
             f.create_dataset("mask/train", data=np.array(names[: len(names) - n_valid], dtype="S"))
             f.create_dataset("mask/valid", data=np.array(names[len(names) - n_valid:], dtype="S"))
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600 files; the dataset is an ordinary file
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+
+    atomic_write(out, write)
 
 
 def collect(args) -> dict:
-    from tqdm import tqdm
-
-    import envs  # noqa: F401
-
     env_id = TASKS[args.task]
     parts = _parts_dir(args)
     done = _finished(parts)
@@ -279,9 +259,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.out.exists() and not args.overwrite:
         raise UserError(f"--out {args.out} exists; pass --overwrite to replace it, or choose another --out")
     env_id = TASKS[args.task]
-    import envs  # noqa: F401
-    from envs.experts import EXPERTS
-
     if env_id not in EXPERTS:
         raise UserError(f"--task {args.task}: the {env_id} expert is not built yet "
                         f"(available: {sorted(k for k, v in TASKS.items() if v in EXPERTS)})")

@@ -6,10 +6,10 @@
 #        - Debian 13: the stock Mesa lavapipe (mesa-vulkan-drivers 25.x);
 #        - Debian 12: the stock Mesa (22.3) lacks descriptorBindingPartiallyBound, so lavapipe 25.x is taken
 #          from Debian's own bookworm-backports suite, unpacked into .venv/vulkan and selected at run time
-#          by e3flow/rendering.py. System libraries are not touched.
+#          by envs/rendering.py. System libraries are not touched.
 #   2. .venv with torch (the CPU build when there is no NVIDIA GPU, never a multi-GB CUDA download)
 #   3. the project (editable) with its hardware and mimicgen extras, then the BRDF table cache (see
-#      e3flow/rendering.py)
+#      envs/rendering.py)
 #
 # Environment knobs (all optional): E3FLOW_PYTHON (interpreter), E3FLOW_EXTRAS (default "hardware,mimicgen").
 set -euo pipefail
@@ -118,5 +118,5 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 
-"$VENV/bin/python" -c 'from e3flow.rendering import brdf_lut; brdf_lut()'
+"$VENV/bin/python" -c 'from envs.rendering import brdf_lut; brdf_lut()'
 log "ready: $("$VENV/bin/python" -c 'import torch, sapien; print("torch", torch.__version__, "| sapien", sapien.__version__)' 2>/dev/null)"

@@ -14,6 +14,8 @@ def run(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_packages_import():
+    import apps.cli  # noqa: F401
+    import contract.actions  # noqa: F401
     import deploy  # noqa: F401
     import e3flow
     import robots.piper
@@ -23,11 +25,11 @@ def test_packages_import():
 
 
 def test_version_and_help_list_the_entry_points():
-    from e3flow.cli import COMMANDS
+    from apps.cli import COMMANDS
 
-    res = run("-m", "e3flow", "--version")
+    res = run("-m", "apps", "--version")
     assert res.returncode == 0 and res.stdout.strip() == "e3flow 0.1.0"
-    res = run("-m", "e3flow", "--help")
+    res = run("-m", "apps", "--help")
     assert res.returncode == 0
     for name in COMMANDS:
         assert name in res.stdout

@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_default_job_writes_an_honest_report(tmp_path):
     out = tmp_path / "job"
-    res = subprocess.run([sys.executable, "-m", "e3flow", "job", "--demos", "1", "--train-steps", "2", "--episodes",
+    res = subprocess.run([sys.executable, "-m", "apps", "job", "--demos", "1", "--train-steps", "2", "--episodes",
                           "1", "--max-eval-steps", "8", "--workers", "1", "--out", str(out)],
                          cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]

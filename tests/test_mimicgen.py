@@ -14,8 +14,8 @@ import torch
 from mimicgen_fixture import write_scripted_stack
 from test_policy import tiny_policy
 
-from e3flow import mimicgen as mg
 from e3flow.dataset import DemoDataset
+from envs import mimicgen as mg
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 0  # the demo's, and the runner's episode seed: the runner then starts where the demo started
@@ -31,7 +31,7 @@ def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("mimicgen")
     raw, out = d / "stack_raw.hdf5", d / "stack.hdf5"
     assert write_scripted_stack(raw, seeds=[SEED]) == 1
-    res = subprocess.run([sys.executable, "-m", "e3flow", "mimicgen-convert", str(raw), str(out)], cwd=ROOT,
+    res = subprocess.run([sys.executable, "-m", "apps", "mimicgen-convert", str(raw), str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     return raw, out

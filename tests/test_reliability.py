@@ -15,7 +15,7 @@ import torch
 from test_policy import observation, tiny_policy
 from test_train import ROOT, make_file
 
-from e3flow import cli
+from apps import cli
 from e3flow.dataset import DemoDataset
 from e3flow.errors import UserError
 from e3flow.train import TrainConfig, Trainer
@@ -184,7 +184,7 @@ def test_bad_checkpoints_are_one_line_naming_the_file(tmp_path, capsys, kind, ma
 
 
 def test_the_e3flow_command_prints_one_line(tmp_path):
-    res = subprocess.run([sys.executable, "-m", "e3flow", *train_args(tmp_path / "none.hdf5", tmp_path / "run")],
+    res = subprocess.run([sys.executable, "-m", "apps", *train_args(tmp_path / "none.hdf5", tmp_path / "run")],
                          cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and res.stderr.strip().splitlines() == [
         f"error: no demonstration file at {tmp_path / 'none.hdf5'} (--debug for the traceback)"]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from e3flow.rendering import compute_brdf_lut
+from envs.rendering import compute_brdf_lut
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENE = textwrap.dedent("""
     import json, sys, time
     import numpy as np
-    from e3flow.rendering import ensure_vulkan_driver, install_brdf_lut, brdf_lut
+    from envs.rendering import ensure_vulkan_driver, install_brdf_lut, brdf_lut
     ensure_vulkan_driver()
     import sapien
     use_lut, out = sys.argv[1] == "ours", sys.argv[2]

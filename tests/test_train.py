@@ -117,7 +117,7 @@ def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     assert steps == list(range(1, 13))  # both runs, each step once, across the resume
     assert {"train/grad_norm", "train/lr", "epoch/loss"} <= set(events.Tags()["scalars"])
 
-    res = subprocess.run([sys.executable, "-m", "e3flow", "eval", "--checkpoint", str(tmp_path / "run"),
+    res = subprocess.run([sys.executable, "-m", "apps", "eval", "--checkpoint", str(tmp_path / "run"),
                           "--episodes", "1", "--max-steps", "9", "--record", "1"],
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]

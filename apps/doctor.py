@@ -6,18 +6,19 @@ import json
 import time
 from pathlib import Path
 
+# envs first: importing it selects the Vulkan driver (ensure_vulkan_driver) before SAPIEN is loaded
+from envs.rendering import ensure_vulkan_driver, patch_maniskill_cameras  # noqa: I001
+
+import cv2  # noqa: E402
+import gymnasium as gym  # noqa: E402
+import mani_skill.envs  # noqa: E402,F401  (registers the envs)
+import numpy as np  # noqa: E402
+import sapien  # noqa: E402
+import torch  # noqa: E402
+
 
 def run_doctor(out_dir: str) -> int:
-    from e3flow.rendering import ensure_vulkan_driver, patch_maniskill_cameras
-
-    icd = ensure_vulkan_driver()
-    import cv2
-    import gymnasium as gym
-    import mani_skill.envs  # noqa: F401  (registers the envs)
-    import numpy as np
-    import sapien
-    import torch
-
+    icd = ensure_vulkan_driver()  # the driver in use (selected when envs was imported)
     patch_maniskill_cameras()
     report = {
         "torch": torch.__version__,

@@ -14,15 +14,20 @@ import sys
 import time
 from pathlib import Path
 
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display; before pyplot is imported
+import matplotlib.pyplot as plt  # noqa: E402
+
+from e3flow.policy import E3FlowPolicy  # noqa: E402
+from e3flow.train import TrainConfig, Trainer  # noqa: E402
+from envs import TASK_ENVS  # noqa: E402
+from envs.evaluate import evaluate  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def loss_curve(log: Path, png: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
     fig, ax = plt.subplots(figsize=(5, 3))
     ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], marker="o")
@@ -37,10 +42,6 @@ def loss_curve(log: Path, png: Path) -> None:
 
 def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Path, workers: int = 2,
             preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None) -> dict:
-    from e3flow.evaluate import evaluate
-    from e3flow.policy import E3FlowPolicy
-    from e3flow.train import TASK_ENVS, TrainConfig, Trainer
-
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
     data = out / f"{task}_{demos}demos.hdf5"

@@ -8,15 +8,28 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import functools
 import inspect
+import json
 import sys
 import textwrap
 import types
 import typing
+from pathlib import Path
 from typing import Callable
 
+import torch
+
+from apps.doctor import run_doctor
+from apps.job import run_job
 from e3flow import __version__
+from e3flow.dataset import read_hdf5
 from e3flow.errors import UserError, add_debug_argument, run_main
+from e3flow.policy import E3FlowPolicy
+from e3flow.train import CHOICES, TrainConfig, Trainer, checkpoint_folder
+from envs import TASK_ENVS
+from envs.evaluate import evaluate
+from envs.mimicgen import convert, evaluate_robosuite
 
 #: name -> (help line, function that adds its arguments, function that runs it and returns an exit code)
 COMMANDS: dict[str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]] = {}
@@ -36,8 +49,6 @@ def _doctor_arguments(p: argparse.ArgumentParser) -> None:
 
 @command("doctor", "check this machine: torch, the Vulkan driver, one ManiSkill frame rendered to PNG", _doctor_arguments)
 def _doctor(args: argparse.Namespace) -> int:
-    from e3flow.doctor import run_doctor
-
     return run_doctor(args.out)
 
 
@@ -74,9 +85,8 @@ def add_dataclass_arguments(p: argparse.ArgumentParser, cls, required=(), choice
 
 
 def _train_arguments(p: argparse.ArgumentParser) -> None:
-    from e3flow.train import CHOICES, TrainConfig
-
-    add_dataclass_arguments(p, TrainConfig, required=("task", "data", "out"), choices=CHOICES)
+    choices = {**CHOICES, "task": sorted(TASK_ENVS)}  # the task names are the task side's
+    add_dataclass_arguments(p, TrainConfig, required=("task", "data", "out"), choices=choices)
     p.add_argument("--new-run", action="store_true",
                    help="start afresh where --out holds a run with other settings (the old run is moved to OUT.old-N)")
 
@@ -84,13 +94,11 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
 @command("train", "train E3Flow on a demonstration file (resumes an interrupted run with the same settings)",
          _train_arguments)
 def _train(args: argparse.Namespace) -> int:
-    import torch
-
-    from e3flow.train import TrainConfig, Trainer
-
     torch.set_num_threads(max(1, torch.get_num_threads()))
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    print(Trainer(cfg, new_run=args.new_run).train())
+    # evaluation during training (every eval_every epochs) runs in the twin of the run's task
+    twin = functools.partial(evaluate, env_id=TASK_ENVS[cfg.task], episodes=cfg.eval_episodes, record=0)
+    print(Trainer(cfg, new_run=args.new_run, evaluate=twin if cfg.eval_every else None).train())
     return 0
 
 
@@ -107,13 +115,6 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
 
 @command("eval", "evaluate a checkpoint on its twin task; prints and writes a JSON summary", _eval_arguments)
 def _eval(args: argparse.Namespace) -> int:
-    import json
-    from pathlib import Path
-
-    from e3flow.evaluate import evaluate
-    from e3flow.policy import E3FlowPolicy
-    from e3flow.train import TASK_ENVS, TrainConfig
-
     run = Path(args.checkpoint)
     folder = checkpoint_folder(run)
     task = args.task
@@ -130,18 +131,6 @@ def _eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def checkpoint_folder(run) -> "Path":
-    """A run folder -> its checkpoints/best, else checkpoints/last, else the folder itself (with config.json)."""
-    from pathlib import Path
-
-    run = Path(run)
-    folder = next((f for f in (run / "checkpoints" / "best", run / "checkpoints" / "last", run)
-                   if (f / "config.json").is_file()), None)
-    if folder is None:
-        raise UserError(f"--checkpoint {run}: no config.json in it or in its checkpoints/best or checkpoints/last")
-    return folder
-
-
 def _job_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="stack_blocks")
     p.add_argument("--demos", type=int, default=10)
@@ -155,10 +144,6 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
 
 @command("job", "the default end-to-end job: collect demos -> train -> evaluate -> report.md", _job_arguments)
 def _job(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from e3flow.job import run_job
-
     run_job(args.task, args.demos, args.train_minutes, args.episodes, Path(args.out), args.workers,
             max_eval_steps=args.max_eval_steps, train_steps=args.train_steps)
     return 0
@@ -174,11 +159,6 @@ def _mimicgen_convert_arguments(p: argparse.ArgumentParser) -> None:
 @command("mimicgen-convert", "MimicGen/robomimic hdf5 -> point clouds, wrist images, absolute actions",
          _mimicgen_convert_arguments)
 def _mimicgen_convert(args: argparse.Namespace) -> int:
-    import json
-    from pathlib import Path
-
-    from e3flow.mimicgen import convert
-
     print(json.dumps(convert(Path(args.inp), Path(args.out), tuple(args.cameras), args.n_demos)))
     return 0
 
@@ -193,12 +173,6 @@ def _mimicgen_eval_arguments(p: argparse.ArgumentParser) -> None:
 @command("mimicgen-eval", "evaluate a checkpoint in robosuite with absolute OSC control (fixed seeds)",
          _mimicgen_eval_arguments)
 def _mimicgen_eval(args: argparse.Namespace) -> int:
-    import json
-
-    from e3flow.dataset import read_hdf5
-    from e3flow.mimicgen import evaluate_robosuite
-    from e3flow.policy import E3FlowPolicy
-
     with read_hdf5(args.data) as f:
         env_args = json.loads(f["data"].attrs["env_args"])
     policy = E3FlowPolicy.from_pretrained(checkpoint_folder(args.checkpoint)).eval()

@@ -7,25 +7,20 @@ stop on success or at the task's step limit; success rate, mean episode length, 
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
+import cv2
+import gymnasium as gym
 import numpy as np
 import torch
+from mani_skill.utils.registration import REGISTERED_ENVS
+
+from contract.observation import ObservationHistory, to_policy_obs
 
 EVAL_SEED = 100_000  # evaluation seeds start here, far from the demonstration seeds
 
 
-def to_policy_obs(obs: dict) -> dict:
-    """Twin observation (1, *) -> the policy's per-step observation (1, *): image float (1, 3, 84, 84) in [0, 1]."""
-    out = {k: v.float() for k, v in obs.items() if k != "robot0_eye_in_hand_image"}
-    out["robot0_eye_in_hand_image"] = obs["robot0_eye_in_hand_image"].permute(0, 3, 1, 2).float() / 255.0
-    return out
-
-
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
-    import cv2
-
     h, w = frames[0].shape[:2]
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     for f in frames:
@@ -35,12 +30,9 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
 
 def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = None, record: int = 1,
              tilt_deg: float = 0.0, seed: int = EVAL_SEED, max_steps: int | None = None) -> dict:
-    import gymnasium as gym
-
-    import envs  # noqa: F401
-
-    from mani_skill.utils.registration import REGISTERED_ENVS
-
+    """The policy's chunks (``predict_action`` on the last ``n_obs_steps`` observations, ``n_action_steps``
+    actions executed each) from seeds seed, seed + 1, ...; the latency is the median of what predict_action
+    reports per chunk (its ``timing``)."""
     env = gym.make(env_id, tilt_deg=tilt_deg, render_mode="rgb_array" if record else None)
     limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
     out_dir = Path(out_dir) if out_dir is not None else None
@@ -48,22 +40,20 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
         out_dir.mkdir(parents=True, exist_ok=True)
     policy.eval()
     results, latencies = [], []
-    original = policy.predict_action
-
-    def timed_predict(*args, **kwargs):
-        out = original(*args, **kwargs)
-        latencies.append(out["timing"]["total_ms"])
-        return out
-
-    policy.predict_action = timed_predict
+    history = ObservationHistory(policy.config.n_obs_steps)
     try:
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
-            policy.reset()
+            history.reset()
+            chunk: list[torch.Tensor] = []
             frames, success, steps = [], False, 0
             while steps < limit:
-                with torch.no_grad():
-                    action = policy.select_action(to_policy_obs(obs))
+                history.push(to_policy_obs(obs))
+                if not chunk:  # a new chunk when the last one is used up
+                    out = policy.predict_action(history.stacked())
+                    latencies.append(out["timing"]["total_ms"])
+                    chunk = list(out["action"].unbind(1))
+                action = chunk.pop(0)
                 obs, _, terminated, truncated, info = env.step(action[0].cpu().numpy())
                 steps += 1
                 if out_dir is not None and i < record:
@@ -77,7 +67,6 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
                 write_mp4(frames, out_dir / f"episode_{i:03d}.mp4")
             results.append({"seed": seed + i, "success": success, "steps": steps})
     finally:
-        policy.predict_action = original
         env.close()
     summary = {"env_id": env_id, "episodes": episodes, "tilt_deg": tilt_deg,
                "success_rate": float(np.mean([r["success"] for r in results])) if results else 0.0,

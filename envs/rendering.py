@@ -5,8 +5,8 @@ Two facts drive this module (measured, see README "Platform notes"):
 1. SAPIEN needs a Vulkan device even for physics-only ManiSkill envs. Without a GPU, `scripts/setup.sh`
    installs Mesa's lavapipe into ``<venv>/vulkan`` (on Debian 12 from the distribution's backports suite,
    next to the system's libraries, not over them). :func:`ensure_vulkan_driver` points SAPIEN's Vulkan loader at
-   it, so no user ever exports a variable by hand. It must run before SAPIEN creates its render device; every
-   project entry point (``import e3flow``, ``import envs``, ``deploy``) calls it first.
+   it, so no user ever exports a variable by hand. It must run before SAPIEN creates its render device:
+   ``import envs`` calls it first, and so does every entry point that renders (they import ``envs``).
 2. The first frame of every process makes SAPIEN build a 512x512 split-sum BRDF table with a compute shader,
    which takes seconds to tens of seconds on lavapipe. We compute the same table once in numpy, cache it on
    disk, and hand it to every camera (:func:`install_brdf_lut`, :func:`patch_maniskill_cameras`).
@@ -17,11 +17,12 @@ from __future__ import annotations
 import ctypes
 import os
 import sys
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
+
+from e3flow.files import atomic_write
 
 #: Where ``scripts/setup.sh`` puts the private lavapipe driver (inside the virtual environment).
 VULKAN_DIR = Path(sys.prefix) / "vulkan"
@@ -124,16 +125,14 @@ def brdf_lut() -> np.ndarray:
             pass  # a damaged cache file is recomputed below
     lut = compute_brdf_lut()
     path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile(dir=path.parent, suffix=".tmp", delete=False) as f:
-        np.save(f, lut)
-    os.replace(f.name, path)
+    atomic_write(path, lambda f: np.save(f, lut), suffix=".tmp.npy")
     return lut
 
 
 @lru_cache(maxsize=1)
 def _brdf_texture():
     """One device texture per process, shared by every camera (a 4 MB upload, not one per camera)."""
-    import sapien
+    import sapien  # not at the top: this module selects the Vulkan driver, before SAPIEN is loaded
 
     return sapien.render.RenderTexture(brdf_lut(), 2, "r32g32b32a32sfloat", 1, "linear", "edge")
 
@@ -151,7 +150,7 @@ def patch_maniskill_cameras() -> None:
     global _patched
     if _patched:
         return
-    from mani_skill.envs.scene import ManiSkillScene
+    from mani_skill.envs.scene import ManiSkillScene  # not at the top: loads SAPIEN (see _brdf_texture)
 
     original = ManiSkillScene.add_camera
 

@@ -22,7 +22,15 @@ import os
 import shutil
 from pathlib import Path
 
+import h5py
 import numpy as np
+import torch
+from tqdm import tqdm
+
+from contract.actions import action_to_matrix
+from contract.observation import OBS_KEYS, to_policy_obs
+from envs.collect import atomic_savez, check_output_path, write_dataset
+from envs.observation import fuse_point_cloud
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen rendering without a display (Mesa llvmpipe on a CPU)
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -34,7 +42,7 @@ TABLE_HALF, TOP_MARGIN, HEIGHT = 0.3, 0.01, 0.6  # m: crop around the table cent
 
 def make_env(env_args: dict, absolute: bool, cameras=("agentview",)):
     """robosuite env from a robomimic ``env_args`` (JSON dict), with cameras for the cloud and the wrist image."""
-    import robosuite
+    import robosuite  # the optional mimicgen extra (robosuite, mujoco): imported only where an env is made
 
     kwargs = dict(env_args["env_kwargs"])
     controller = dict(kwargs.get("controller_configs") or {})
@@ -74,8 +82,6 @@ def workspace(env) -> tuple[np.ndarray, np.ndarray]:
 
 def observation(env, obs: dict, cameras) -> dict:
     """robosuite observation -> the policy's (same keys and shapes as the twin's)."""
-    from envs.observation import fuse_point_cloud
-
     cloud = fuse_point_cloud([camera_view(env, obs, c) for c in cameras], workspace(env))
     return {"point_cloud": cloud, "robot0_eye_in_hand_image": np.ascontiguousarray(obs[f"{HAND}_image"][::-1]),
             "robot0_eef_pos": obs["robot0_eef_pos"].astype(np.float32),
@@ -107,10 +113,7 @@ def absolute_action(env, delta: np.ndarray) -> np.ndarray:
 def to_robosuite_action(action10: np.ndarray) -> np.ndarray:
     """10-D absolute action -> robosuite's absolute OSC input [position, axis-angle, gripper], converted with
     robosuite's own transform utilities (the ones its controller decodes with)."""
-    import robosuite.utils.transform_utils as T
-    import torch
-
-    from contract.actions import action_to_matrix
+    import robosuite.utils.transform_utils as T  # the optional mimicgen extra, as in make_env
 
     R = action_to_matrix(torch.as_tensor(action10, dtype=torch.float64)).numpy()[:3, :3]
     return np.concatenate([action10[:3], T.quat2axisangle(T.mat2quat(R)), [action10[9]]])
@@ -118,8 +121,6 @@ def to_robosuite_action(action10: np.ndarray) -> np.ndarray:
 
 def convert_demo(env, model_file: str, states: np.ndarray, actions: np.ndarray, cameras) -> dict:
     """One demo -> arrays of the training layout."""
-    from contract.observation import OBS_KEYS
-
     frames = {k: [] for k in OBS_KEYS}
     absolute = []
     reset_to(env, model_file, states[0])
@@ -136,11 +137,6 @@ def convert_demo(env, model_file: str, states: np.ndarray, actions: np.ndarray, 
 
 
 def convert(inp: Path, out: Path, cameras=("agentview",), n_demos: int | None = None) -> dict:
-    import h5py
-    from tqdm import tqdm
-
-    from envs.collect import atomic_savez, check_output_path, write_dataset
-
     inp, out = Path(inp), Path(out)
     if not inp.is_file():
         raise SystemExit(f"{inp}: no such file")
@@ -177,10 +173,6 @@ def convert(inp: Path, out: Path, cameras=("agentview",), n_demos: int | None = 
 def evaluate_robosuite(policy, env_args: dict, episodes: int, cameras=("agentview",), max_steps: int = 400,
                        seed0: int = 100000) -> dict:
     """Absolute-OSC rollouts from fixed seeds, stopping on success; the policy's per-chunk actions in order."""
-    import torch
-
-    from e3flow.evaluate import to_policy_obs
-
     env = make_env(env_args, absolute=True, cameras=cameras)
     results = []
     for ep in range(episodes):

@@ -1,3 +1,0 @@
-from e3flow.cli import main
-
-raise SystemExit(main())
