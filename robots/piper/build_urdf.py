@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from contract.rotations import rot_x, rot_z
+
 HERE = Path(__file__).resolve().parent
 
 # piper_sdk/kinematics/piper_fk.py, dh_is_offset=1 (firmware >= S-V1.6-3): modified (Craig) DH,
@@ -39,16 +41,6 @@ FINGER_BASE_Z = 0.095  # m along flange z where the fingers slide
 TCP_Z = 0.145  # m along flange z, between the fingertip pads (calibrate on the real arm)
 CAMERA_XYZ = (-0.04, 0.0, 0.065)  # m in the flange frame: the wrist D435 above the gripper body
 CAMERA_LOOKAT = (0.0, 0.0, TCP_Z + 0.05)  # it looks just past the fingertips
-
-
-def rot_x(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def rot_z(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 def rpy(R: np.ndarray) -> tuple[float, float, float]:
