@@ -93,7 +93,11 @@ from mani_skill.envs.sapien_env import BaseEnv  # noqa: E402
 from mani_skill.utils.building.ground import build_ground  # noqa: E402
 from mani_skill.utils.registration import register_env  # noqa: E402
 
-from robots.piper import FINGER_OPEN, READY_QPOS  # noqa: E402
+from robots.piper import FINGER_OPEN  # noqa: E402
+
+#: the tcp where READY_QPOS has it (0.1 m above the base at x = 0.3 m) but pointing straight down (joint5 2.9 mrad
+#: from its limit), so the test cube sits square between the fingers (READY_QPOS leans the tool 3 deg)
+DOWN_QPOS = np.array([0.0, 1.6369, -1.1959, 0.0, 1.2171, 0.0])
 
 CUBE = 0.03
 
@@ -126,11 +130,11 @@ class PiperCubeTest(BaseEnv):
     @property
     def tcp_rest(self):
         u = yourdfpy.URDF.load(str(URDF))
-        return fk(u, READY_QPOS, "tcp")[:3, 3]
+        return fk(u, DOWN_QPOS, "tcp")[:3, 3]
 
     def _initialize_episode(self, env_idx, options):
         tcp = self.tcp_rest
-        self.agent.robot.set_qpos(torch.tensor(np.concatenate([READY_QPOS, [FINGER_OPEN] * 2]), dtype=torch.float32))
+        self.agent.robot.set_qpos(torch.tensor(np.concatenate([DOWN_QPOS, [FINGER_OPEN] * 2]), dtype=torch.float32))
         self.pedestal.set_pose(sapien.Pose([tcp[0], tcp[1], (tcp[2] - CUBE / 2) / 2]))
         self.cube.set_pose(sapien.Pose(tcp.tolist()))
 
@@ -163,12 +167,12 @@ def self_contacts(env):
 def test_maniskill_loads_the_agent_and_the_rest_pose_is_collision_free(cube_env, urdf):
     env = cube_env
     for _ in range(10):  # hold the rest pose
-        env.step(np.concatenate([READY_QPOS, [FINGER_OPEN]]))
+        env.step(np.concatenate([DOWN_QPOS, [FINGER_OPEN]]))
     q = env.agent.robot.get_qpos()[0].numpy()
-    np.testing.assert_allclose(q[:6], READY_QPOS, atol=2e-3)
+    np.testing.assert_allclose(q[:6], DOWN_QPOS, atol=2e-3)
     # the simulated tcp is the URDF's tcp
     np.testing.assert_allclose(env.agent.tcp_pose.p[0].numpy(), fk(urdf, q[:6], "tcp", q[6])[:3, 3], atol=1e-3)
-    contacts = [c for c in self_contacts(env) if "cube" not in c[:2] and "pedestal" not in c[:2]]
+    contacts = [c for c in self_contacts(env) if not any(n.endswith(("cube", "pedestal")) for n in c[:2])]
     assert all(sep > 0 and impulse == 0 for *_, sep, impulse in contacts), contacts
     assert env.agent.robot.links_map["camera_link"] is not None
     assert len(env.agent.controller.configs) == 2 and env.action_space.shape == (7,)
@@ -179,15 +183,15 @@ def test_gripper_closes_on_a_3cm_cube_and_holds_it_while_lifting(cube_env, urdf)
     env.reset(seed=0)
     start = env.cube.pose.p[0].numpy().copy()
     for _ in range(15):  # close: per-finger target below zero keeps a squeezing force on the cube
-        env.step(np.concatenate([READY_QPOS, [-0.005]]))
+        env.step(np.concatenate([DOWN_QPOS, [-0.005]]))
     fingers = env.agent.robot.get_qpos()[0, 6:].numpy()
     np.testing.assert_allclose(fingers, CUBE / 2, atol=2e-3)  # stopped by the cube, not closed through it
     assert bool(env.agent.is_grasping(env.cube)[0])
 
-    target = fk(urdf, READY_QPOS, "tcp")[:3, 3] + [0, 0, 0.1]
-    sol = least_squares(lambda q: fk(urdf, q, "tcp")[:3, 3] - target, READY_QPOS, bounds=np.array(LIMITS).T)
+    target = fk(urdf, DOWN_QPOS, "tcp")[:3, 3] + [0, 0, 0.1]
+    sol = least_squares(lambda q: fk(urdf, q, "tcp")[:3, 3] - target, DOWN_QPOS, bounds=np.array(LIMITS).T)
     for s in np.linspace(0, 1, 40):  # lift 10 cm in 2 s
-        env.step(np.concatenate([(1 - s) * READY_QPOS + s * sol.x, [-0.005]]))
+        env.step(np.concatenate([(1 - s) * DOWN_QPOS + s * sol.x, [-0.005]]))
     for _ in range(20):
         env.step(np.concatenate([sol.x, [-0.005]]))
     cube, tcp = env.cube.pose.p[0].numpy(), env.agent.tcp_pose.p[0].numpy()
