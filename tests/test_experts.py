@@ -13,7 +13,8 @@ from envs.experts.grasps import GRASP_LEAN_DEG, lying_grasp, on_board
 from envs.experts.planner import Planner
 from envs.experts.skills import faces_down
 from envs.experts.storing_toys import toy_grasp
-from envs.tasks.common import actor_matrix, against_stop, rot_z, set_actor
+from contract.rotations import rot_z
+from envs.tasks.common import actor_matrix, against_stop, set_actor
 from envs.tasks.stack_blocks import StackBlocksEnv
 
 BLOCK = StackBlocksEnv.BLOCK

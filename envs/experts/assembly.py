@@ -11,7 +11,8 @@ import numpy as np
 from envs.experts.grasps import closing_axis, upright_grasp
 from envs.experts.planner import Planner
 from envs.experts.skills import OPEN, hold, pick_and_place
-from envs.tasks.common import actor_matrix, rot_z
+from contract.rotations import rot_z
+from envs.tasks.common import actor_matrix
 
 
 def nearest_quarter_turn(R_slot: np.ndarray, up: np.ndarray):

@@ -24,7 +24,8 @@ import sapien
 import torch
 from mani_skill.utils.registration import register_env
 
-from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, ring, rot_y, rot_z, set_actor
+from contract.rotations import rot_y, rot_z
+from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, ring, set_actor
 from envs.twin import PiperTwinEnv
 
 WOOD, RIM = [0.7, 0.55, 0.35, 1], [0.45, 0.3, 0.2, 1]

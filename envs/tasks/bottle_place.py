@@ -24,7 +24,8 @@ import sapien
 import torch
 from mani_skill.utils.registration import register_env
 
-from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, rot_y, rot_z, set_actor
+from contract.rotations import rot_y, rot_z
+from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, set_actor
 from envs.twin import PiperTwinEnv
 
 COLOURS = [[0.2, 0.6, 0.85, 1], [0.85, 0.9, 0.95, 1], [0.9, 0.2, 0.2, 1]]  # of the bottle's round parts

@@ -9,6 +9,8 @@ import sapien
 import torch
 from mani_skill.utils.structs.pose import Pose
 
+from contract.rotations import matrix_to_quat_xyzw, rot_y, rot_z
+
 #: rubber-like contact: objects stay put on a 60 deg board and in the PIPER's fingers
 GRIP = sapien.physx.PhysxMaterial(static_friction=2.0, dynamic_friction=2.0, restitution=0.0)
 SLOPE_HALF = (0.07, 0.09, 0.006)  # m, the inclined board
@@ -17,20 +19,8 @@ LEDGE = (0.006, 0.02)  # m, half-thickness and height of the stop along the boar
 
 def quat_from_matrix(R: np.ndarray) -> list[float]:
     """(3, 3) -> wxyz (SAPIEN order)."""
-    from envs.observation import matrix_to_quat_xyzw
-
     x, y, z, w = matrix_to_quat_xyzw(R)
     return [float(w), float(x), float(y), float(z)]
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
 def material(rgba) -> sapien.render.RenderMaterial:

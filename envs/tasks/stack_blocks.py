@@ -27,7 +27,8 @@ import sapien
 import torch
 from mani_skill.utils.registration import register_env
 
-from envs.tasks.common import (GRIP, SLOPE_HALF, actor_matrix, against_stop, build_slope, material, place_slope, rot_z,
+from contract.rotations import rot_z
+from envs.tasks.common import (GRIP, SLOPE_HALF, actor_matrix, against_stop, build_slope, material, place_slope,
                                set_actor, slope_angle)
 from envs.twin import PiperTwinEnv
 
