@@ -24,6 +24,7 @@ from apps.doctor import run_doctor
 from apps.job import run_job
 from e3flow import __version__
 from e3flow.dataset import read_hdf5
+from e3flow.devices import DEVICE_HELP, resolve_device
 from e3flow.errors import UserError, add_debug_argument, run_main
 from e3flow.policy import E3FlowPolicy
 from e3flow.train import CHOICES, TrainConfig, Trainer, checkpoint_folder
@@ -111,6 +112,7 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default=None, help="twin task (default: the run's train_config.json)")
     p.add_argument("--out", default=None, help="folder for summary.json and videos (default: RUN/eval)")
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many steps (default: the task's)")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
 
 
 @command("eval", "evaluate a checkpoint on its twin task; prints and writes a JSON summary", _eval_arguments)
@@ -123,7 +125,7 @@ def _eval(args: argparse.Namespace) -> int:
         if not cfg_file.is_file():
             raise UserError(f"--checkpoint {run}: no train_config.json, so pass --task")
         task = TrainConfig.from_json(cfg_file).task
-    policy = E3FlowPolicy.from_pretrained(folder)
+    policy = E3FlowPolicy.from_pretrained(folder, device=resolve_device(args.device))
     out = Path(args.out) if args.out else run / "eval"
     summary = evaluate(policy, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
                        max_steps=args.max_steps)

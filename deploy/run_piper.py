@@ -29,6 +29,7 @@ from contract.observation import to_policy_obs  # noqa: E402
 from deploy.backends import PiperSDKBackend, TwinBackend  # noqa: E402
 from deploy.cameras import RealSenseRig  # noqa: E402
 from deploy.loop import DeployLoop, SimClock, WallClock  # noqa: E402
+from e3flow.devices import DEVICE_HELP, resolve_device  # noqa: E402
 from e3flow.errors import add_debug_argument, run_main  # noqa: E402
 from e3flow.policy import E3FlowPolicy  # noqa: E402
 from e3flow.train import checkpoint_folder  # noqa: E402
@@ -48,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", type=Path, help="camera config JSON for the real rig (deploy/cameras.py)")
     p.add_argument("--max-steps", type=int, default=300, help="policy steps (10 Hz) per episode")
     p.add_argument("--seed", type=int, default=100000, help="twin episode seed (default: %(default)s)")
+    p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--yes", action="store_true", help="move the real arm without asking for confirmation first")
     add_debug_argument(p)
     return p
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     folder = checkpoint_folder(args.checkpoint)
     torch.set_num_threads(1)
-    policy = E3FlowPolicy.from_pretrained(folder).eval()
+    policy = E3FlowPolicy.from_pretrained(folder, device=resolve_device(args.device))
     n_obs = policy.config.n_obs_steps
     arm = None
     if args.sim:

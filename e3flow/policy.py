@@ -3,7 +3,10 @@
     policy = E3FlowPolicy(E3FlowConfig.preset("cpu"))
     out = policy.predict_action(obs)       # obs: str -> (B, To, *)  ->  "action" (B, Ta, 10), "action_pred" (B, T, 10)
     loss, info = policy.forward(batch)     # batch = obs + "action" (B, T, 10)
-    policy.save_pretrained(path); E3FlowPolicy.from_pretrained(path)
+    policy.save_pretrained(path); E3FlowPolicy.from_pretrained(path, device="cuda")
+
+Inputs may live on any device: ``predict_action`` and ``forward`` move them to the policy's (the one place that does),
+and ``predict_action`` hands its actions back on the device of the observation.
 
 Actions are absolute world-frame TCP poses: position (3), rotation columns 1 and 2 (3 + 3), gripper (1).
 """
@@ -162,6 +165,7 @@ class E3FlowPolicy(nn.Module):
         ``step_noise`` (B, steps, horizon, 10) fixes DDPM's per-step noise. The observation is encoded once.
         """
         validate_observation(obs, self.config, self.network.image is not None)
+        caller_device = obs["robot0_eef_pos"].device
         obs = self._device_dtype(obs)
         t0 = time.perf_counter()
         net_obs, center = self.normalizer.observation(obs)
@@ -177,6 +181,7 @@ class E3FlowPolicy(nn.Module):
         self._check_finite(pred)
         start = self.config.n_obs_steps - 1
         t2 = time.perf_counter()
+        pred = pred.to(caller_device)
         return {"action": pred[:, start: start + self.config.n_action_steps], "action_pred": pred,
                 "timing": {"encode_ms": 1e3 * (t1 - t0), "total_ms": 1e3 * (t2 - t0)}}
 
@@ -230,7 +235,8 @@ class E3FlowPolicy(nn.Module):
         atomic_write(path / "config.json", lambda f: Path(f).write_text(json.dumps(self.config.to_dict(), indent=2)))
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, map_location: str = "cpu") -> "E3FlowPolicy":
+    def from_pretrained(cls, path: str | Path, device: str | torch.device = "cpu") -> "E3FlowPolicy":
+        """The policy saved in the folder ``path`` (any device's checkpoint), in eval mode on ``device``."""
         path = Path(path)
         for name in ("config.json", "model.safetensors"):
             if not (path / name).is_file():
@@ -241,7 +247,7 @@ class E3FlowPolicy(nn.Module):
             raise ValueError(f"{path / 'config.json'}: {e}") from e
         policy = cls(config)
         try:
-            state = load_file(str(path / "model.safetensors"), device=map_location)
+            state = load_file(str(path / "model.safetensors"))  # saved from CPU tensors, loaded onto the CPU
         except (SafetensorError, OSError) as e:
             raise ValueError(f"{path / 'model.safetensors'}: not a readable safetensors file ({e})") from e
         own = policy.state_dict()
@@ -254,5 +260,5 @@ class E3FlowPolicy(nn.Module):
                 raise ValueError(f"{path / 'model.safetensors'}: {k} has shape {tuple(v.shape)},"
                                  f" config.json implies {tuple(own[k].shape)}")
         policy.load_state_dict(state)
-        return policy.eval()
+        return policy.to(device).eval()
 

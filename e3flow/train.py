@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from e3flow.config import METHODS, E3FlowConfig
 from e3flow.dataset import DemoDataset
+from e3flow.devices import PRECISIONS, autocast, check_device_name, resolve_device
 from e3flow.errors import DictConfig, UserError
 from e3flow.files import atomic_write
 from e3flow.model.fusion import FUSION_MODES
@@ -39,10 +40,15 @@ from e3flow.policy import E3FlowPolicy
 
 #: the allowed values of TrainConfig's choice fields (also the CLI's choices; the task names are the task side's,
 #: checked by the application that evaluates them)
-CHOICES = {"preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES}
-#: fields an existing run may change on resume: when to stop, checkpoint and evaluate, never what is trained
-#: (the method, sizes, data, batches, schedule or seed of the optimizer steps already taken)
-RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes")
+CHOICES = {"preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES, "precision": PRECISIONS}
+#: fields an existing run may change on resume: when to stop, checkpoint and evaluate, and where it computes, never
+#: what is trained (the method, sizes, data, batches, schedule or seed of the optimizer steps already taken).
+#: ``precision`` is one of them although bf16 rounds the forward pass differently: the weights, gradients and
+#: optimizer state stay fp32 in either, so the checkpoint is the same and a run moved between a bf16 GPU and an fp32
+#: machine goes on training the same model (only the exact step-for-step replay of a resume needs the same device
+#: and precision, as it needs the same hardware).
+RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes", "device",
+             "precision")
 
 
 @dataclass
@@ -93,6 +99,10 @@ class TrainConfig(DictConfig):
     """Stop after this many optimizer steps (tests, smoke runs); None: run all epochs."""
     max_minutes: float | None = None
     """Stop (with a checkpoint) once the run has trained this long in all, across resumes; None: no limit."""
+    device: str = "auto"
+    """Where the policy, EMA, optimizer state and batches live: 'auto' (cuda when present), 'cpu', 'cuda', 'cuda:N'."""
+    precision: str = "fp32"
+    """Forward pass precision: 'fp32', or 'bf16' autocast (CUDA only; weights and optimizer state stay fp32)."""
 
     def __post_init__(self):
         self.betas = tuple(self.betas)
@@ -107,6 +117,11 @@ class TrainConfig(DictConfig):
         for name in ("lr", "grad_clip", "max_minutes"):
             if getattr(self, name) is not None and not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        # the name only: whether this machine has the device is the Trainer's check, so that a saved
+        # train_config.json of a GPU run still loads (and resumes with --device cpu) on a machine without one
+        check_device_name(self.device, "TrainConfig.device")
+        if self.precision == "bf16" and self.device == "cpu":
+            raise ValueError("TrainConfig.precision 'bf16' runs on CUDA only, and TrainConfig.device is 'cpu'")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay!r}")
 
@@ -184,6 +199,8 @@ class Trainer:
         self.cfg = cfg
         self.evaluate = evaluate
         self.out = Path(cfg.out)
+        self.device = resolve_device(cfg.device)
+        autocast(self.device, cfg.precision)  # refuses bf16 off CUDA before anything is loaded
         if not new_run:
             self._check_settings()
         torch.manual_seed(cfg.seed)
@@ -192,6 +209,7 @@ class Trainer:
         self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment)
         self.policy = E3FlowPolicy(E3FlowConfig.preset(cfg.preset, method=cfg.method, fusion=cfg.fusion))
         self.policy.normalizer.fit(**self.train_set.normalizer_stats())
+        self.policy.to(self.device)  # before the optimizer and the EMA copy: their state is made on the device
         if new_run:
             self._move_old_run_aside()
         self.out.mkdir(parents=True, exist_ok=True)
@@ -234,7 +252,7 @@ class Trainer:
         state_file = self.out / "checkpoints" / "last" / "training_state.pt"
         if not state_file.is_file():
             return
-        state = torch.load(state_file, weights_only=True)
+        state = torch.load(state_file, map_location=self.device, weights_only=True)  # saved on any device
         self.policy.load_state_dict(state["model"])
         self.ema.model.load_state_dict(state["ema"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -242,7 +260,7 @@ class Trainer:
         self.step, self.epoch, self.best = int(state["step"]), int(state["epoch"]), float(state["best"])
         self.epoch_step = int(state.get("epoch_step", 0))
         self.train_seconds = float(state.get("train_seconds", 0.0))
-        _set_rng_state(state["rng"])
+        _set_rng_state({k: v.cpu() if torch.is_tensor(v) else v for k, v in state["rng"].items()})
         print(f"resumed from {state_file} at epoch {self.epoch}, step {self.step}")
 
     def save(self, name: str = "last") -> None:
@@ -291,7 +309,8 @@ class Trainer:
             self.policy.train()
             losses = []
             for batch in itertools.islice(loader, self.epoch_step, None):
-                loss, info = self.policy(batch)
+                with autocast(self.device, cfg.precision):
+                    loss, info = self.policy(batch)  # the policy moves the batch to its device
                 self._check_finite("loss", info["loss"])
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()

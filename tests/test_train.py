@@ -11,6 +11,8 @@ import pytest
 import torch
 
 from e3flow.dataset import DemoDataset
+from e3flow.errors import UserError
+from e3flow.policy import E3FlowPolicy
 from e3flow.train import TrainConfig, Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,3 +139,30 @@ def test_time_budget_is_the_runs_total_across_resumes(tmp_path):
     again = Trainer(cfg)  # resumes: the budget is spent, so it trains no further
     again.train()
     assert again.step == first.step and again.train_seconds == first.train_seconds
+
+
+def test_devices_cpu_runs_cuda_is_refused_here_and_checkpoints_load_on_any_device(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = dict(data=str(data), batch_size=8, warmup_steps=1, epochs=50, fusion="none", augment=False, max_steps=2)
+    trainer = Trainer(TrainConfig(**cfg, out=str(tmp_path / "run"), device="cpu", precision="fp32"))
+    trainer.train()
+    assert trainer.device == torch.device("cpu") and trainer.step == 2
+    assert all(p.device.type == "cpu" for p in trainer.ema.model.parameters())
+    assert all(t.device.type == "cpu" for s in trainer.optimizer.state.values() for t in s.values())
+    # training_state.pt onto an explicit map_location, the EMA policy onto a named device
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last" / "training_state.pt", map_location="cpu",
+                       weights_only=True)
+    assert state["step"] == 2
+    loaded = E3FlowPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "last", device="cpu")
+    assert next(loaded.parameters()).device.type == "cpu" and not loaded.training
+    with pytest.raises(ValueError, match="TrainConfig.device must be 'auto', 'cpu', 'cuda' or 'cuda:N', got 'gpu'"):
+        TrainConfig(device="gpu")
+    with pytest.raises(ValueError, match="precision 'bf16' runs on CUDA only"):
+        TrainConfig(device="cpu", precision="bf16")
+    if not torch.cuda.is_available():
+        with pytest.raises(UserError, match="device 'cuda': this machine has no CUDA device"):
+            Trainer(TrainConfig(**cfg, out=str(tmp_path / "cuda"), device="cuda"))
+        with pytest.raises(UserError, match="precision 'bf16' runs on CUDA only"):
+            Trainer(TrainConfig(**cfg, out=str(tmp_path / "bf16"), device="auto", precision="bf16"))
+        assert not (tmp_path / "cuda").exists() and not (tmp_path / "bf16").exists()  # refused before writing
