@@ -5,12 +5,22 @@
 
 Sample i starts at step t of a demo: observations t .. t+To-1, actions t .. t+T-1 (the policy executes actions
 To-1 .. To-1+Ta-1 of them), padded at the episode's ends by repeating the first / last step.
+
+A sample's randomness (its augmentation and, with ``sample_noise``, the generative method's noise "noise" (T, 10) and
+uniforms "noise_times" (3,)) is drawn from its own generator, seeded by (seed, epoch, i): a sample is the same
+whichever batch, DataLoader worker or DDP rank draws it, and a resumed epoch needs no RNG state (``set_epoch``).
+
+Memory (``in_memory``): None (auto) holds every array of the selected demos in RAM when their uncompressed bytes
+(from the file's metadata) times the processes of this machine that each load a copy (torchrun's LOCAL_WORLD_SIZE)
+stay under a quarter of the available RAM (MemAvailable of /proc/meminfo); else every sample is read from the file,
+opened once in each process that reads (a DataLoader worker opens its own, never a handle inherited over fork).
 """
 
 from __future__ import annotations
 
 import contextlib
 import math
+import os
 from pathlib import Path
 
 import h5py
@@ -43,21 +53,51 @@ def _quat_mul_xyzw(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
                      w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2, w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2], -1)
 
 
+def available_ram_bytes() -> int:
+    """MemAvailable of /proc/meminfo (what can be allocated without swapping), else the free physical pages."""
+    with contextlib.suppress(OSError, StopIteration, ValueError):
+        with open("/proc/meminfo") as f:
+            return 1024 * int(next(line for line in f if line.startswith("MemAvailable:")).split()[1])
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def _file_key(key: str) -> str:
+    """A sample key -> its dataset in a demo group."""
+    return "actions" if key == "action" else f"obs/{key}"
+
+
 class DemoDataset(torch.utils.data.Dataset):
     def __init__(self, path: str | Path, horizon: int = 16, n_obs_steps: int = 2, n_demos: int | None = None,
                  seed: int = 0, split: str = "train", augment: bool = False, max_yaw_deg: float = 90.0,
-                 crop: int = 76):
+                 crop: int = 76, in_memory: bool | None = None, sample_noise: bool = False):
         self.path, self.horizon, self.n_obs_steps = Path(path), horizon, n_obs_steps
         self.augment, self.max_yaw, self.crop = augment, math.radians(max_yaw_deg), crop
+        self.seed, self.epoch, self.sample_noise = seed, 0, sample_noise
+        self._file, self._file_pid = None, None  # the lazily opened file of the process that reads (not in_memory)
         if not self.path.is_file():
             raise FileNotFoundError(f"no demonstration file at {self.path}")
         with read_hdf5(self.path) as f:
             if "data" not in f:
                 raise KeyError(f"{self.path}: no 'data' group (not a robomimic-layout file)")
             names = self._split(f, split)
-            names = self._subset(names, n_demos, seed)
-            self.demos = [self._load(f, name) for name in names]
-        self.index = [(d, t) for d, demo in enumerate(self.demos) for t in range(-(n_obs_steps - 1), len(demo["action"]) - n_obs_steps + 1)]
+            self.names = self._subset(names, n_demos, seed)
+            self.in_memory = self.fits_in_memory(f, self.names) if in_memory is None else in_memory
+            demos = [self._load(f, name) for name in self.names]  # every array checked once, kept if in_memory
+        self.lengths = [len(demo["action"]) for demo in demos]
+        self.demos = demos if self.in_memory else None
+        self.index = [(d, t) for d, T in enumerate(self.lengths) for t in range(-(n_obs_steps - 1), T - n_obs_steps + 1)]
+
+    @staticmethod
+    def fits_in_memory(f, names: list[str]) -> bool:
+        """The module docstring's rule: the demos' uncompressed bytes x this machine's processes < RAM / 4."""
+        size = sum(f["data"][name][_file_key(key)].nbytes for name in names for key in ("action", *OBS_KEYS)
+                   if _file_key(key) in f["data"][name])
+        copies = int(os.environ.get("LOCAL_WORLD_SIZE", 1))
+        return size * copies < available_ram_bytes() / 4
+
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch of the samples' random draws (before the epoch's DataLoader starts its workers)."""
+        self.epoch = epoch
 
     def _split(self, f, split: str) -> list[str]:
         demos = sorted(f["data"], key=lambda n: int(n.split("_")[-1]))
@@ -82,42 +122,56 @@ class DemoDataset(torch.utils.data.Dataset):
         if out["action"].ndim != 2 or out["action"].shape[1] != 10:
             raise ValueError(f"{self.path}: data/{name}/actions must be (T, 10) absolute poses, got {out['action'].shape}")
         for key in OBS_KEYS:
-            if f"obs/{key}" not in g:
+            if _file_key(key) not in g:
                 raise KeyError(f"{self.path}: data/{name}/obs is missing {key!r}")
-            out[key] = g["obs"][key][:]
+            out[key] = g[_file_key(key)][:]
             if len(out[key]) != len(out["action"]):
                 raise ValueError(f"{self.path}: data/{name}/obs/{key} has {len(out[key])} steps, actions have "
                                  f"{len(out['action'])}")
         for key, arr in out.items():  # once, at loading: a NaN in a demo would poison every step trained on it
             if arr.dtype.kind == "f" and not np.isfinite(arr).all():
                 step = int(np.nonzero(~np.isfinite(arr).reshape(len(arr), -1).all(1))[0][0])
-                where = "actions" if key == "action" else f"obs/{key}"
-                raise ValueError(f"{self.path}: data/{name}/{where} holds NaN or inf (first at step {step})")
+                raise ValueError(f"{self.path}: data/{name}/{_file_key(key)} holds NaN or inf (first at step {step})")
         return out
 
     def __len__(self) -> int:
         return len(self.index)
 
-    def _window(self, arr: np.ndarray, start: int, length: int) -> np.ndarray:
-        idx = np.clip(np.arange(start, start + length), 0, len(arr) - 1)  # pad by repeating the ends
-        return arr[idx]
+    def _window(self, d: int, key: str, start: int, length: int) -> np.ndarray:
+        """Steps start .. start+length-1 of demo d's array ``key``, padded by repeating the ends."""
+        idx = np.clip(np.arange(start, start + length), 0, self.lengths[d] - 1)
+        if self.in_memory:
+            return self.demos[d][key][idx]
+        lo = idx[0]  # h5py reads a slice; the padding repeats rows of it
+        return self._h5()["data"][self.names[d]][_file_key(key)][lo: idx[-1] + 1][idx - lo]
+
+    def _h5(self):
+        """This process's own handle on the file (a forked DataLoader worker opens its own)."""
+        if self._file_pid != os.getpid():
+            self._file, self._file_pid = h5py.File(self.path, "r"), os.getpid()
+        return self._file
+
+    def __getstate__(self):  # a spawned worker opens its own file too
+        return {**self.__dict__, "_file": None, "_file_pid": None}
 
     def __getitem__(self, i: int) -> dict:
         d, t = self.index[i]
-        demo = self.demos[d]
         To = self.n_obs_steps
-        sample = {k: self._window(demo[k], t, To).astype(np.float32) for k in OBS_KEYS if k != "robot0_eye_in_hand_image"}
-        image = self._window(demo["robot0_eye_in_hand_image"], t, To).astype(np.float32) / 255.0
-        sample["action"] = self._window(demo["action"], t, self.horizon).copy()
+        sample = {k: self._window(d, k, t, To).astype(np.float32) for k in OBS_KEYS if k != "robot0_eye_in_hand_image"}
+        image = self._window(d, "robot0_eye_in_hand_image", t, To).astype(np.float32) / 255.0
+        sample["action"] = self._window(d, "action", t, self.horizon).astype(np.float32)
+        rng = np.random.default_rng((self.seed, self.epoch, i))  # this sample's own draws (module docstring)
         if self.augment:
-            sample, image = self._augment(sample, image)
+            sample, image = self._augment(sample, image, rng)
+        if self.sample_noise:
+            sample["noise"] = rng.standard_normal(sample["action"].shape, dtype=np.float32)  # x0 (T, 10)
+            sample["noise_times"] = rng.random(3, dtype=np.float32)  # the method's uniforms (generative.py)
         sample["robot0_eye_in_hand_image"] = np.ascontiguousarray(image.transpose(0, 3, 1, 2))
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
 
-    def _augment(self, s: dict, image: np.ndarray):
+    def _augment(self, s: dict, image: np.ndarray, rng: np.random.Generator):
         """Rotation about the current gripper (yaw about world z), applied to cloud, proprio and actions alike;
         a random crop of the wrist image, resized back by padding-free nearest sampling."""
-        rng = np.random
         R = _rot_z(rng.uniform(-self.max_yaw, self.max_yaw))
         c = s["robot0_eef_pos"][-1].copy()
         s["point_cloud"][..., :3] = (s["point_cloud"][..., :3] - c) @ R.T + c
@@ -130,7 +184,7 @@ class DemoDataset(torch.utils.data.Dataset):
         a[:, 3:6] = a[:, 3:6] @ R.T
         a[:, 6:9] = a[:, 6:9] @ R.T
         H = image.shape[1]
-        y0, x0 = rng.randint(0, H - self.crop + 1, 2)
+        y0, x0 = rng.integers(0, H - self.crop + 1, 2)
         idx = np.round(np.linspace(0, self.crop - 1, H)).astype(int)
         image = image[:, y0 + idx][:, :, x0 + idx]
         return s, image

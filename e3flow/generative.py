@@ -3,6 +3,8 @@
 Each method is a training loss and a sampler around ``model(x, t)``: x (B, T, Da) in the policy's normalised
 action space, t (B, n_times) in [0, 1]. Time runs from noise (t = 0) to data (t = 1). All samplers are
 equivariant maps of the initial noise x0 (and, for DDPM, of the per-step noise) given an equivariant model.
+A loss's randomness is x0 and ``u`` (B, 3) uniforms in [0, 1) (its times), both drawn per sample by the training
+data (DemoDataset's sample_noise), or ``u`` here when not given.
 """
 
 from __future__ import annotations
@@ -13,6 +15,11 @@ from typing import Callable
 import torch
 
 Model = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def _uniforms(u: torch.Tensor | None, a: torch.Tensor) -> torch.Tensor:
+    """The loss's per-sample uniforms (B, 3): the given ones, else drawn here."""
+    return torch.rand(a.shape[0], 3, device=a.device, dtype=a.dtype) if u is None else u.to(a.dtype)
 
 
 def _expand(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -27,8 +34,8 @@ class RectifiedFlow:
     def __init__(self, steps: int):
         self.steps = steps
 
-    def loss(self, model: Model, a: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
-        t = torch.rand(a.shape[0], device=a.device, dtype=a.dtype)
+    def loss(self, model: Model, a: torch.Tensor, x0: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+        t = _uniforms(u, a)[:, 0]
         xt = (1 - _expand(t, a)) * x0 + _expand(t, a) * a
         return (model(xt, t[:, None]) - (a - x0)).pow(2).mean()
 
@@ -59,8 +66,8 @@ class Diffusion:
     def _ab(self, k: torch.Tensor | int, like: torch.Tensor) -> torch.Tensor:
         return self.alpha_bar.to(like)[k]
 
-    def loss(self, model: Model, a: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
-        k = torch.randint(0, self.K, (a.shape[0],), device=a.device)
+    def loss(self, model: Model, a: torch.Tensor, x0: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+        k = (_uniforms(u, a)[:, 0] * self.K).long().clamp(max=self.K - 1)  # uniform over 0 .. K-1
         ab = _expand(self._ab(k, a), a)
         xk = ab.sqrt() * a + (1 - ab).sqrt() * x0
         return (model(xk, (k.to(a.dtype) / self.K)[:, None]) - x0).pow(2).mean()
@@ -101,15 +108,14 @@ class MeanFlow:
     def __init__(self, steps: int, ratio: float, alpha: float | None = None):
         self.steps, self.ratio, self.alpha = steps, ratio, alpha
 
-    def _times(self, a: torch.Tensor):
-        B = a.shape[0]
-        t, r = torch.rand(B, device=a.device, dtype=a.dtype), torch.rand(B, device=a.device, dtype=a.dtype)
-        t, r = torch.maximum(t, r), torch.minimum(t, r)
-        r = torch.where(torch.rand(B, device=a.device) < self.ratio, r, t)
+    def _times(self, a: torch.Tensor, u: torch.Tensor | None):
+        u = _uniforms(u, a)
+        t, r = torch.maximum(u[:, 0], u[:, 1]), torch.minimum(u[:, 0], u[:, 1])
+        r = torch.where(u[:, 2] < self.ratio, r, t)
         return r, t
 
-    def loss(self, model: Model, a: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
-        r, t = self._times(a)
+    def loss(self, model: Model, a: torch.Tensor, x0: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
+        r, t = self._times(a, u)
         v = a - x0
         xt = (1 - _expand(t, a)) * x0 + _expand(t, a) * a
         times = lambda r_, t_: torch.stack([r_, t_], dim=-1)

@@ -212,7 +212,8 @@ class E3FlowPolicy(nn.Module):
 
     # ---- training ----------------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        """batch = obs (B, To, *) + "action" (B, horizon, 10) -> (loss, info)."""
+        """batch = obs (B, To, *) + "action" (B, horizon, 10), optionally "noise" (B, horizon, 10) and "noise_times"
+        (B, 3) -> (loss, info)."""
         if "action" not in batch:
             raise KeyError("batch is missing 'action'")
         if batch["action"].shape[1:] != (self.config.horizon, ACTION_DIM):
@@ -222,7 +223,9 @@ class E3FlowPolicy(nn.Module):
         net_obs, center = self.normalizer.observation(batch)
         a = self.normalizer.action(batch["action"], center)
         cond = self.network.encode(**net_obs)
-        loss = self.method.loss(self._model(cond), a, torch.randn_like(a))
+        # the batch's own per-sample noise when the data draws it (DemoDataset(sample_noise=True)), else drawn here
+        x0 = batch["noise"] if "noise" in batch else torch.randn_like(a)
+        loss = self.method.loss(self._model(cond), a, x0, batch.get("noise_times"))
         return loss, {"loss": loss.item()}
 
     # ---- checkpoints -------------------------------------------------------------------------------------

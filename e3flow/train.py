@@ -9,6 +9,11 @@ Run folder: ``train_config.json`` (the resolved run settings), ``log.jsonl`` (on
 scheduler, raw weights, EMA, RNG states, step, epoch and the batch inside it; loaded with ``weights_only=True``).
 An existing run resumes only with the settings it was started with (all but RESUMABLE); ``--new-run`` first moves
 it to ``OUT.old-N``.
+
+Under ``torchrun --nproc-per-node N`` (e3flow.distributed) every rank runs this trainer on its share of each global
+batch of ``batch_size`` samples (DistributedSampler; DistributedDataParallel averages the gradients); rank 0 alone
+keeps the EMA, evaluates and writes the run folder. A sample is the same whichever rank draws it (its randomness is
+its own, DemoDataset), so N processes take the steps of one to float tolerance.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from e3flow.config import METHODS, E3FlowConfig
+from e3flow import distributed
 from e3flow.dataset import DemoDataset
 from e3flow.devices import PRECISIONS, autocast, check_device_name, resolve_device
 from e3flow.errors import DictConfig, UserError
@@ -48,7 +54,7 @@ CHOICES = {"preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES,
 #: machine goes on training the same model (only the exact step-for-step replay of a resume needs the same device
 #: and precision, as it needs the same hardware).
 RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes", "device",
-             "precision")
+             "precision", "num_workers", "in_memory")
 
 
 @dataclass
@@ -72,7 +78,7 @@ class TrainConfig(DictConfig):
     epochs: int = 100
     """Passes over the training demos (also the length of the cosine schedule)."""
     batch_size: int = 64
-    """Samples per optimizer step."""
+    """Samples per optimizer step: the global batch, split evenly over torchrun's processes."""
     lr: float = 1e-4
     """Peak learning rate of AdamW."""
     betas: tuple[float, float] = (0.95, 0.999)
@@ -103,6 +109,10 @@ class TrainConfig(DictConfig):
     """Where the policy, EMA, optimizer state and batches live: 'auto' (cuda when present), 'cpu', 'cuda', 'cuda:N'."""
     precision: str = "fp32"
     """Forward pass precision: 'fp32', or 'bf16' autocast (CUDA only; weights and optimizer state stay fp32)."""
+    num_workers: int = 0
+    """DataLoader worker processes (0: batches made in the training process, best on a 2-core machine)."""
+    in_memory: bool | None = None
+    """Hold the demos in RAM (None: when they fit, e3flow/dataset.py's rule); else read from the file per sample."""
 
     def __post_init__(self):
         self.betas = tuple(self.betas)
@@ -110,7 +120,7 @@ class TrainConfig(DictConfig):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"TrainConfig.{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         bounds = {"epochs": 1, "batch_size": 1, "checkpoint_every": 1, "eval_episodes": 1, "n_demos": 1,
-                  "max_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0}  # None: not set
+                  "max_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0}  # None: not set
         for name, low in bounds.items():
             if getattr(self, name) is not None and getattr(self, name) < low:
                 raise ValueError(f"TrainConfig.{name} must be >= {low}, got {getattr(self, name)!r}")
@@ -185,6 +195,17 @@ def _set_rng_state(state: dict) -> None:
     random.setstate((3, tuple(state["python"]), None))
 
 
+def timed(batches):
+    """(batch, seconds spent waiting for it) for each batch of the iterable."""
+    batches = iter(batches)
+    while True:
+        t0 = time.monotonic()
+        batch = next(batches, None)
+        if batch is None:
+            return
+        yield batch, time.monotonic() - t0
+
+
 class Trainer:
     """``Trainer(cfg).train()``. An existing run folder resumes, and only if ``cfg`` keeps its settings (all but
     RESUMABLE); ``new_run=True`` moves an existing run aside (to OUT.old-1, OUT.old-2, ...) and starts afresh.
@@ -199,32 +220,48 @@ class Trainer:
         self.cfg = cfg
         self.evaluate = evaluate
         self.out = Path(cfg.out)
-        self.device = resolve_device(cfg.device)
+        self.ranks = distributed.ranks_from_env()
+        if cfg.batch_size % self.ranks.world:
+            raise UserError(f"TrainConfig.batch_size {cfg.batch_size} is the global batch: it must be divisible by "
+                            f"the {self.ranks.world} processes of torchrun")
+        self.device = resolve_device(cfg.device, self.ranks.local_rank)
         autocast(self.device, cfg.precision)  # refuses bf16 off CUDA before anything is loaded
         if not new_run:
             self._check_settings()
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
-        self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment)
+        self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment,
+                                     in_memory=cfg.in_memory, sample_noise=True)
         self.policy = E3FlowPolicy(E3FlowConfig.preset(cfg.preset, method=cfg.method, fusion=cfg.fusion))
         self.policy.normalizer.fit(**self.train_set.normalizer_stats())
         self.policy.to(self.device)  # before the optimizer and the EMA copy: their state is made on the device
-        if new_run:
-            self._move_old_run_aside()
-        self.out.mkdir(parents=True, exist_ok=True)
-        atomic_write(self.out / "train_config.json",
-                     lambda f: Path(f).write_text(json.dumps(cfg.to_dict(), indent=2)))
+        distributed.start(self.ranks, self.device)
+        if self.ranks.is_main:
+            if new_run:
+                self._move_old_run_aside()
+            self.out.mkdir(parents=True, exist_ok=True)
+            atomic_write(self.out / "train_config.json",
+                         lambda f: Path(f).write_text(json.dumps(cfg.to_dict(), indent=2)))
+        distributed.barrier()  # the others resume from what rank 0 has (re)arranged
+        # one permutation per epoch seeded by (seed, epoch), the same on every rank; rank r takes its share of each
+        # global batch (positions r, r + N, ...: together the batch one process takes)
+        self.sampler = torch.utils.data.DistributedSampler(self.train_set, num_replicas=self.ranks.world,
+                                                           rank=self.ranks.rank, shuffle=True, seed=cfg.seed)
         self.steps_per_epoch = math.ceil(len(self.train_set) / cfg.batch_size)
         total = cfg.epochs * self.steps_per_epoch
         self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, betas=cfg.betas,
                                            weight_decay=cfg.weight_decay)
         self.scheduler = cosine_with_warmup(self.optimizer, cfg.warmup_steps, total)
-        self.ema = EMA(self.policy, cfg.ema_decay)
+        self.ema = EMA(self.policy, cfg.ema_decay) if self.ranks.is_main else None
         self.step, self.epoch, self.best = 0, 0, -1.0
         self.epoch_step = 0  # batches done in the current epoch: a run stopped inside an epoch resumes there
         self.train_seconds = 0.0  # wall time spent training, over every call (the max_minutes budget)
         self._resume()
+        # the training step's module: the policy itself, or under torchrun the policy in DistributedDataParallel
+        # (whole: its forward is the training step), which averages the gradients over the ranks
+        self.model = self.policy if self.ranks.world == 1 else torch.nn.parallel.DistributedDataParallel(
+            self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None)
 
     # ---- checkpoints -------------------------------------------------------------------------------------
     def _check_settings(self) -> None:
@@ -254,14 +291,16 @@ class Trainer:
             return
         state = torch.load(state_file, map_location=self.device, weights_only=True)  # saved on any device
         self.policy.load_state_dict(state["model"])
-        self.ema.model.load_state_dict(state["ema"])
+        if self.ema is not None:
+            self.ema.model.load_state_dict(state["ema"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.epoch, self.best = int(state["step"]), int(state["epoch"]), float(state["best"])
         self.epoch_step = int(state.get("epoch_step", 0))
         self.train_seconds = float(state.get("train_seconds", 0.0))
         _set_rng_state({k: v.cpu() if torch.is_tensor(v) else v for k, v in state["rng"].items()})
-        print(f"resumed from {state_file} at epoch {self.epoch}, step {self.step}")
+        if self.ranks.is_main:
+            print(f"resumed from {state_file} at epoch {self.epoch}, step {self.step}")
 
     def save(self, name: str = "last") -> None:
         folder = self.out / "checkpoints" / name
@@ -289,7 +328,25 @@ class Trainer:
         return self._tensorboard
 
     # ---- the loop ----------------------------------------------------------------------------------------
+    def _loader(self) -> torch.utils.data.DataLoader:
+        """The current epoch's batches of this rank (batch_size / world samples each), after its done ones."""
+        cfg = self.cfg
+        self.sampler.set_epoch(self.epoch)
+        self.train_set.set_epoch(self.epoch)  # before the workers start: they copy the dataset
+        return torch.utils.data.DataLoader(self.train_set, batch_size=cfg.batch_size // self.ranks.world,
+                                           sampler=self.sampler, num_workers=cfg.num_workers,
+                                           pin_memory=self.device.type == "cuda",
+                                           drop_last=len(self.train_set) > cfg.batch_size)
+
     def train(self) -> dict:
+        try:
+            progress = self._train()
+            distributed.barrier()  # no rank leaves while rank 0 still writes
+            return progress
+        finally:
+            distributed.stop()
+
+    def _train(self) -> dict:
         cfg = self.cfg
         t_start, seconds_before = time.monotonic(), self.train_seconds
         if cfg.max_minutes is not None and seconds_before > 60 * cfg.max_minutes:
@@ -298,37 +355,40 @@ class Trainer:
         if cfg.max_steps is not None and self.step >= cfg.max_steps:
             print(f"the run has taken {self.step} of its max_steps = {cfg.max_steps} steps: done")
             return self.progress()
-        loader_gen = torch.Generator()
-        bar = tqdm(total=cfg.epochs * self.steps_per_epoch, initial=self.step, desc="train", unit="step")
+        main = self.ranks.is_main
+        bar = tqdm(total=cfg.epochs * self.steps_per_epoch, initial=self.step, desc="train", unit="step",
+                   disable=not main)
         done = False
         while self.epoch < cfg.epochs and not done:
             # the epoch's batches depend on the seed and the epoch only, so a resumed epoch skips the ones done
-            loader = torch.utils.data.DataLoader(self.train_set, batch_size=cfg.batch_size, shuffle=True,
-                                                 generator=loader_gen.manual_seed(cfg.seed + self.epoch),
-                                                 drop_last=len(self.train_set) > cfg.batch_size)
+            loader = self._loader()
             self.policy.train()
-            losses = []
-            for batch in itertools.islice(loader, self.epoch_step, None):
+            losses, waited, t_epoch = [], 0.0, time.monotonic()
+            for batch, wait in timed(itertools.islice(loader, self.epoch_step, None)):
+                waited += wait
                 with autocast(self.device, cfg.precision):
-                    loss, info = self.policy(batch)  # the policy moves the batch to its device
-                self._check_finite("loss", info["loss"])
+                    loss, info = self.model(batch)  # the policy moves the batch to its device
+                step_loss = distributed.mean(info["loss"], self.device)  # the global batch's
+                self._check_finite("loss", step_loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip))
                 self._check_finite("gradient norm", grad_norm)
                 self.optimizer.step()
                 self.scheduler.step()
-                self.ema.update(self.policy)
                 self.step += 1
                 self.epoch_step += 1
-                losses.append(info["loss"])
-                self.tensorboard.add_scalar("train/loss", info["loss"], self.step)
-                self.tensorboard.add_scalar("train/grad_norm", grad_norm, self.step)
-                self.tensorboard.add_scalar("train/lr", self.scheduler.get_last_lr()[0], self.step)
-                bar.update(1)
-                bar.set_postfix(loss=f"{info['loss']:.4f}", epoch=self.epoch)
+                losses.append(step_loss)
+                if main:
+                    self.ema.update(self.policy)
+                    self.tensorboard.add_scalar("train/loss", step_loss, self.step)
+                    self.tensorboard.add_scalar("train/grad_norm", grad_norm, self.step)
+                    self.tensorboard.add_scalar("train/lr", self.scheduler.get_last_lr()[0], self.step)
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{step_loss:.4f}", epoch=self.epoch)
                 self.train_seconds = seconds_before + time.monotonic() - t_start
-                out_of_time = cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes
+                out_of_time = distributed.any_rank(  # every rank stops at the same step
+                    cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes, self.device)
                 if (cfg.max_steps is not None and self.step >= cfg.max_steps) or out_of_time:
                     done = True
                     break
@@ -336,20 +396,30 @@ class Trainer:
             if finished:
                 self.epoch, self.epoch_step = self.epoch + 1, 0
             record = {"epoch": self.epoch, "step": self.step, "loss": float(np.mean(losses)),
-                      "lr": self.scheduler.get_last_lr()[0]}
-            if finished and cfg.eval_every and self.epoch % cfg.eval_every == 0:
-                summary = self.evaluate(self.ema.model)
-                record["eval_success"] = summary["success_rate"]
-                if summary["success_rate"] > self.best:
-                    self.best = summary["success_rate"]
-                    self.save("best")
-            self.log(record)
-            if done or (finished and (self.epoch % cfg.checkpoint_every == 0 or self.epoch >= cfg.epochs)):
-                self.save("last")
+                      "lr": self.scheduler.get_last_lr()[0],
+                      # of this rank's epoch (rank 0's in the log): the time spent waiting for batches
+                      "data_wait_fraction": waited / max(time.monotonic() - t_epoch, 1e-9)}
+            if main:
+                self._end_of_epoch(record, finished, done)
+            distributed.barrier()  # the others wait for rank 0's evaluation and checkpoint
         bar.close()
-        self.tensorboard.close()
-        self._tensorboard = None
+        if main:
+            self.tensorboard.close()
+            self._tensorboard = None
         return self.progress()
+
+    def _end_of_epoch(self, record: dict, finished: bool, done: bool) -> None:
+        """Rank 0: evaluate (every eval_every epochs), log, checkpoint (every checkpoint_every and at the end)."""
+        cfg = self.cfg
+        if finished and cfg.eval_every and self.epoch % cfg.eval_every == 0:
+            summary = self.evaluate(self.ema.model)
+            record["eval_success"] = summary["success_rate"]
+            if summary["success_rate"] > self.best:
+                self.best = summary["success_rate"]
+                self.save("best")
+        self.log(record)
+        if done or (finished and (self.epoch % cfg.checkpoint_every == 0 or self.epoch >= cfg.epochs)):
+            self.save("last")
 
     def progress(self) -> dict:
         return {"epoch": self.epoch, "step": self.step, "best_success": self.best}
@@ -357,6 +427,7 @@ class Trainer:
     def _check_finite(self, what: str, value: float) -> None:
         """Stop before a non-finite value reaches the weights: no optimizer step, no checkpoint from this state."""
         if not math.isfinite(value):
-            self.tensorboard.close()
+            if self.ranks.is_main:
+                self.tensorboard.close()
             raise UserError(f"{self.out}: non-finite {what} ({value}) at step {self.step + 1} (epoch {self.epoch}); "
                             f"training stopped, no checkpoint written from this state (lower --lr, check the data)")

@@ -166,3 +166,27 @@ def test_devices_cpu_runs_cuda_is_refused_here_and_checkpoints_load_on_any_devic
         with pytest.raises(UserError, match="precision 'bf16' runs on CUDA only"):
             Trainer(TrainConfig(**cfg, out=str(tmp_path / "bf16"), device="auto", precision="bf16"))
         assert not (tmp_path / "cuda").exists() and not (tmp_path / "bf16").exists()  # refused before writing
+
+
+def test_samples_are_the_same_from_memory_or_the_file_and_own_their_randomness(tmp_path):
+    path = make_file(tmp_path / "d.hdf5")
+    held, read = (DemoDataset(path, augment=True, sample_noise=True, in_memory=m) for m in (None, False))
+    assert held.in_memory and not read.in_memory and read.demos is None  # a tiny file fits
+    for i in (0, 5, len(held) - 1):  # the padded ends too
+        a, b = held[i], read[i]
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    again = held[5]
+    assert all(torch.equal(again[k], held[5][k]) for k in again)  # a sample's draws are its own, not the stream's
+    held.set_epoch(1)
+    assert not torch.equal(held[5]["noise"], again["noise"])  # ... and new each epoch
+
+
+def test_workers_and_reading_from_the_file_train_the_same_steps(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = dict(data=str(data), batch_size=8, warmup_steps=1, epochs=50, fusion="none", augment=True, max_steps=6)
+    Trainer(TrainConfig(**cfg, out=str(tmp_path / "plain"))).train()
+    Trainer(TrainConfig(**cfg, out=str(tmp_path / "workers"), num_workers=2, in_memory=False)).train()
+    np.testing.assert_allclose(step_losses(tmp_path / "workers"), step_losses(tmp_path / "plain"), rtol=1e-6)
+    records = [json.loads(l) for l in (tmp_path / "workers" / "log.jsonl").read_text().splitlines()]
+    assert all(0 <= r["data_wait_fraction"] <= 1 for r in records)
