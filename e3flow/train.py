@@ -259,9 +259,11 @@ class Trainer:
         self.train_seconds = 0.0  # wall time spent training, over every call (the max_minutes budget)
         self._resume()
         # the training step's module: the policy itself, or under torchrun the policy in DistributedDataParallel
-        # (whole: its forward is the training step), which averages the gradients over the ranks
+        # (whole: its forward is the training step), which averages the gradients over the ranks; some parameters
+        # get no gradient in a configuration (the colourless cloud's, the image pooling that fem does not use)
         self.model = self.policy if self.ranks.world == 1 else torch.nn.parallel.DistributedDataParallel(
-            self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+            self.policy, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+            find_unused_parameters=True)
 
     # ---- checkpoints -------------------------------------------------------------------------------------
     def _check_settings(self) -> None:

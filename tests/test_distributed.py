@@ -1,0 +1,58 @@
+"""torchrun with 2 CPU processes (gloo) takes the steps of one process with the same global batch, resumes, and
+writes one run folder (rank 0's)."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from test_train import ROOT, make_file, step_losses
+
+from e3flow.errors import UserError
+from e3flow.train import TrainConfig, Trainer
+
+CFG = dict(batch_size=8, warmup_steps=1, epochs=50, fusion="none", augment=True, device="cpu", checkpoint_every=1)
+
+
+def torchrun(data, out, max_steps: int) -> None:
+    """``torchrun --standalone --nproc-per-node 2 -m apps train ...`` (OMP_NUM_THREADS=1 per process)."""
+    options = [f"--{k.replace('_', '-')}={v}" for k, v in CFG.items() if not isinstance(v, bool)]
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "apps", "train", "--task", "stack_blocks", "--data", str(data), "--out", str(out),
+           f"--max-steps={max_steps}", "--augment", *options]
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert res.returncode == 0, res.stderr[-3000:]
+
+
+def test_two_gloo_processes_take_the_steps_of_one_and_resume(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")  # 40 training samples: 5 global batches of 8 (4 per rank) an epoch
+    one = Trainer(TrainConfig(**CFG, data=str(data), out=str(tmp_path / "one"), max_steps=7))
+    one.train()
+    run = tmp_path / "ddp"
+    torchrun(data, run, max_steps=3)  # stops inside the first epoch ...
+    torchrun(data, run, max_steps=7)  # ... and resumes under DDP into the second
+    # the same per-sample draws, the same global batches, the mean over them: the same losses to float tolerance
+    np.testing.assert_allclose(step_losses(run), step_losses(tmp_path / "one"), rtol=1e-5)
+    # the weights within one learning-rate step (1e-4): gloo sums the gradients in another order, and Adam's first
+    # steps are about lr * sign(g), so a parameter whose gradient is near zero may move a little differently
+    ema = load_file(str(run / "checkpoints" / "last" / "model.safetensors"))
+    for name, x in one.ema.model.state_dict().items():
+        torch.testing.assert_close(ema[name], x, rtol=1e-4, atol=1e-4, msg=lambda m: f"{name}: {m}")
+    # one writer: one checkpoint folder with nothing left over, each epoch record once
+    assert [p.name for p in (run / "checkpoints").iterdir()] == ["last"]
+    assert sorted(p.name for p in (run / "checkpoints" / "last").iterdir()) == \
+        ["config.json", "model.safetensors", "training_state.pt"]
+    steps = [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()]
+    assert steps == [3, 5, 7]
+
+
+def test_the_global_batch_must_split_evenly_over_the_processes(tmp_path, monkeypatch):
+    monkeypatch.setenv("WORLD_SIZE", "3")
+    with pytest.raises(UserError, match="batch_size 8 is the global batch: it must be divisible by the 3 processes"):
+        Trainer(TrainConfig(**CFG, data=str(make_file(tmp_path / "d.hdf5")), out=str(tmp_path / "run")))
