@@ -110,8 +110,9 @@ class DeployLoop:
         self.q_cmd, self.finger = q, finger
         return self.measured
 
-    def _hold(self, steps: int = 1) -> None:
-        for _ in range(steps * TICKS_PER_STEP):
+    def _hold(self) -> None:
+        """One policy step holding the last target."""
+        for _ in range(TICKS_PER_STEP):
             self._tick(self.q_cmd, self.finger)
 
     def _execute(self, q_waypoints: np.ndarray, fingers: np.ndarray, result: RunResult, max_steps: int) -> None:

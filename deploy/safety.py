@@ -48,6 +48,7 @@ class SafetyLayer:
         self.fk = forward_kinematics  # (6,) joints -> (4, 4) tcp pose in the base frame
         self.q_lo, self.q_hi = np.asarray(limits.q_lo, float), np.asarray(limits.q_hi, float)
         self.last_sent: np.ndarray | None = None
+        self.last_tcp: np.ndarray | None = None  # (3,) tcp position of last_sent, for parking's inward rule
         self.sent: deque[tuple[float, np.ndarray]] = deque(maxlen=200)  # (time, target) of the last second
         self.last_feedback_t: float | None = None
         self.last_command_t: float | None = None
@@ -132,10 +133,11 @@ class SafetyLayer:
             raise SafetyError(f"joint{i + 1} would jump {step[i]:.4f} rad in one tick (limit {self.limits.max_step})")
         p = self.fk(q)[:3, 3]
         lo, hi = np.asarray(self.limits.tcp_lo), np.asarray(self.limits.tcp_hi)
-        p_last = self.fk(self.last_sent)[:3, 3] if parking else None
-        for k in np.flatnonzero(self._outside(p, lo, hi, p_last, parking)):
+        if parking and self.last_tcp is None:  # nothing sent yet: the measured joints' tcp
+            self.last_tcp = self.fk(self.last_sent)[:3, 3]
+        for k in np.flatnonzero(self._outside(p, lo, hi, self.last_tcp, parking)):
             raise SafetyError(f"tcp {'xyz'[k]} = {p[k]:.3f} m would leave the workspace [{lo[k]}, {hi[k]}]")
-        self.last_sent = q.copy()
+        self.last_sent, self.last_tcp = q.copy(), p
         self.sent.append((now, self.last_sent))
         return q
 

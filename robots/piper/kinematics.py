@@ -4,8 +4,9 @@
     result = ik.solve(actions, q_seed)          # actions (T, 10) or (T, 4, 4); q_seed (6,) the current joints
     if not result.ok: print(result.message)     # which step is unreachable and by how much; do not execute
 
-Every waypoint starts from the current joints (one batched solve), stays inside the joint limits, and the chunk
-is rejected when consecutive waypoints jump further than ``max_step`` (a branch flip).
+Every waypoint starts from the current joints (one batched solve); a pose that solve misses is solved again from
+the previous pose's solution and from the ready pose. Solutions stay inside the joint limits, and the chunk is
+rejected when consecutive waypoints jump further than ``max_step`` (a branch flip).
 """
 
 from __future__ import annotations
