@@ -76,13 +76,59 @@ class EFiLM(nn.Module):
         return torch.cat([g0 * h0 + b0, spread_orders(dot / norm, self.lmax) * h_hi + beta[:, :, 1:]], dim=2)
 
 
-class ConvBlock(nn.Module):
-    """DegreeConv1d -> EquivariantLayerNorm -> GateActivation (Diffusion Policy's Conv1d-GroupNorm-Mish)."""
+class SequenceNorm(nn.Module):
+    """Equivariant GroupNorm of a sequence (B, T, n, C): statistics over the time axis and the channels of a group,
+    per sample, as Diffusion Policy's GroupNorm over (channels / groups, T).
 
-    def __init__(self, lmax: int, c_in: int, c_out: int, kernel: int):
+    l = 0: mean and variance over T and the group's channels. l >= 1: each degree divided by its RMS over T, m and
+    the group's channels. The statistics are invariants (l=0 values and norms of whole l-blocks), the scales per
+    channel and degree, so the norm commutes with rotations exactly; unlike EquivariantLayerNorm (each time step by
+    its own RMS) it keeps how a trajectory's magnitude changes along the chunk. Same parameters as
+    EquivariantLayerNorm (``scale`` (lmax+1, C), ``bias`` (C)).
+    """
+
+    def __init__(self, lmax: int, channels: int, groups: int = 8, eps: float = 1e-6):
+        super().__init__()
+        self.lmax, self.eps = lmax, eps
+        self.groups = groups if channels % groups == 0 else 1
+        self.scale = nn.Parameter(torch.ones(lmax + 1, channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+        self.register_buffer("orders", torch.tensor([2.0 * l + 1 for l in range(1, lmax + 1)]).unsqueeze(-1),
+                             persistent=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B, T, n, C) -> same shape."""
+        B, T, n, C = x.shape
+        G = self.groups
+        x0, hi = x.split([1, n - 1], dim=2)
+        g0 = x0.reshape(B, T, G, C // G)
+        mean = g0.mean(dim=(1, 3), keepdim=True)
+        var = (g0 - mean).square().mean(dim=(1, 3), keepdim=True)
+        x0 = ((g0 - mean) * torch.rsqrt(var + self.eps)).reshape(B, T, 1, C) * self.scale[0] + self.bias
+        sq = sum_orders(hi * hi, self.lmax) / self.orders.to(x.dtype)  # (B, T, lmax, C): per-m mean square
+        mean_sq = sq.reshape(B, T, self.lmax, G, C // G).mean(dim=(1, 4), keepdim=True)  # (B, 1, lmax, G, 1)
+        factor = torch.rsqrt(mean_sq + self.eps).expand(B, 1, self.lmax, G, C // G).reshape(B, 1, self.lmax, C)
+        return torch.cat([x0, hi * spread_orders(factor * self.scale[1:], self.lmax)], dim=2)
+
+
+#: the U-Net's norms: "step" normalises each time step by itself (EquivariantLayerNorm), "sequence" over the time
+#: axis and channel groups (SequenceNorm)
+UNET_NORMS = ("step", "sequence")
+
+
+def make_norm(kind: str, lmax: int, channels: int) -> nn.Module:
+    if kind not in UNET_NORMS:
+        raise ValueError(f"U-Net norm must be one of {list(UNET_NORMS)}, got {kind!r}")
+    return EquivariantLayerNorm(lmax, channels) if kind == "step" else SequenceNorm(lmax, channels)
+
+
+class ConvBlock(nn.Module):
+    """DegreeConv1d -> norm (make_norm) -> GateActivation (Diffusion Policy's Conv1d-GroupNorm-Mish)."""
+
+    def __init__(self, lmax: int, c_in: int, c_out: int, kernel: int, norm: str = "step"):
         super().__init__()
         self.conv = DegreeConv1d(lmax, c_in, c_out, kernel)
-        self.norm = EquivariantLayerNorm(lmax, c_out)
+        self.norm = make_norm(norm, lmax, c_out)
         self.act = GateActivation(lmax, c_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -92,11 +138,11 @@ class ConvBlock(nn.Module):
 class ResidualBlock(nn.Module):
     """ConvBlock -> EFiLM(cond) -> ConvBlock, plus a 1x1 per-degree projection of the input."""
 
-    def __init__(self, lmax: int, c_in: int, c_out: int, c_cond: int, time_dim: int, kernel: int):
+    def __init__(self, lmax: int, c_in: int, c_out: int, c_cond: int, time_dim: int, kernel: int, norm: str = "step"):
         super().__init__()
-        self.block1 = ConvBlock(lmax, c_in, c_out, kernel)
+        self.block1 = ConvBlock(lmax, c_in, c_out, kernel, norm)
         self.film = EFiLM(lmax, c_cond, time_dim, c_out)
-        self.block2 = ConvBlock(lmax, c_out, c_out, kernel)
+        self.block2 = ConvBlock(lmax, c_out, c_out, kernel, norm)
         self.skip = DegreeLinear(lmax, c_in, c_out) if c_in != c_out else nn.Identity()
 
     def forward(self, x: torch.Tensor, modulation: torch.Tensor, time: torch.Tensor) -> torch.Tensor:
@@ -129,13 +175,15 @@ class SphericalTemporalUNet(nn.Module):
 
     Down path: one level per entry of ``down_dims`` (two residual blocks each, stride-2 convolution after all
     but the last), two mid blocks, up path with skip connections (nearest upsampling + convolution), as in
-    Diffusion Policy's ConditionalUnet1D. T must be divisible by 2 ** (len(down_dims) - 1).
+    Diffusion Policy's ConditionalUnet1D. T must be divisible by 2 ** (len(down_dims) - 1). ``norm`` is every
+    conv block's norm (UNET_NORMS): "step" (today's default) or "sequence" (statistics over time and channels).
     """
 
     def __init__(self, lmax: int, action_channels: int, cond_channels: int, down_dims=(200, 400, 800),
-                 kernel: int = 5, time_dim: int = 128, n_times: int = 1):
+                 kernel: int = 5, time_dim: int = 128, n_times: int = 1, norm: str = "step"):
         super().__init__()
         self.lmax = lmax
+        make_norm(norm, lmax, 1)  # refuses an unknown name before any block is built
         self.time = TimeEmbedding(time_dim, n_times)
         c_cond, td = cond_channels, time_dim
         dims = [action_channels, *down_dims]
@@ -144,18 +192,20 @@ class SphericalTemporalUNet(nn.Module):
         for i, (ci, co) in enumerate(pairs):
             last = i == len(pairs) - 1
             self.down.append(nn.ModuleList([
-                ResidualBlock(lmax, ci, co, c_cond, td, kernel), ResidualBlock(lmax, co, co, c_cond, td, kernel),
+                ResidualBlock(lmax, ci, co, c_cond, td, kernel, norm),
+                ResidualBlock(lmax, co, co, c_cond, td, kernel, norm),
                 nn.Identity() if last else DegreeConv1d(lmax, co, co, 3, stride=2),
             ]))
         mid = down_dims[-1]
-        self.mid = nn.ModuleList([ResidualBlock(lmax, mid, mid, c_cond, td, kernel) for _ in range(2)])
+        self.mid = nn.ModuleList([ResidualBlock(lmax, mid, mid, c_cond, td, kernel, norm) for _ in range(2)])
         self.up = nn.ModuleList()
         for ci, co in reversed(pairs[1:]):  # every up level doubles T back; the first skip is not reused
             self.up.append(nn.ModuleList([
-                ResidualBlock(lmax, 2 * co, ci, c_cond, td, kernel), ResidualBlock(lmax, ci, ci, c_cond, td, kernel),
+                ResidualBlock(lmax, 2 * co, ci, c_cond, td, kernel, norm),
+                ResidualBlock(lmax, ci, ci, c_cond, td, kernel, norm),
                 DegreeConv1d(lmax, ci, ci, 3),
             ]))
-        self.final = nn.Sequential(ConvBlock(lmax, down_dims[0], down_dims[0], kernel),
+        self.final = nn.Sequential(ConvBlock(lmax, down_dims[0], down_dims[0], kernel, norm),
                                    DegreeLinear(lmax, down_dims[0], action_channels))
 
     def _residual_blocks(self) -> list[ResidualBlock]:
