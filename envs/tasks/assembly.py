@@ -25,7 +25,8 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from contract.rotations import rot_y, rot_z
-from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, ring, set_actor
+from envs.tasks.common import (GRIP, PICK_STAGES, actor_matrix, material, pick_stage, quat_from_matrix, ring,
+                               set_actor, table_height)
 from envs.twin import PiperTwinEnv
 
 WOOD, RIM = [0.7, 0.55, 0.35, 1], [0.45, 0.3, 0.2, 1]
@@ -49,6 +50,9 @@ class AssemblyEnv(PiperTwinEnv):
     FLOOR = 0.005
     SLOT_Y = 0.045  # the round slot at +y (the robot's left), the square one at -y
     SLOTS = {"cylinder": SLOT_Y, "cuboid": -SLOT_Y}
+    #: evaluation diagnostics: the TCP near a peg, grasping one, one 2 cm above its start, one peg inserted,
+    #: success (both, released)
+    STAGES = PICK_STAGES + ("inserted_one", "placed")
 
     def _build_board(self):
         """Board frame: origin on the table under the board's centre, z up. Each slot sits in a square cell of
@@ -117,3 +121,16 @@ class AssemblyEnv(PiperTwinEnv):
         released = not any(bool(self.agent.is_grasping(p)[0]) for p in self.pegs.values())
         return {"success": torch.tensor([bool(both and released)]),
                 "inserted": torch.tensor([sum(self.inserted(n) for n in self.pegs)])}
+
+    def stage_start(self) -> list[float]:
+        """What :meth:`stage` compares with, taken right after reset: each peg's height."""
+        return [table_height(self, p) for p in self.pegs.values()]
+
+    def stage(self, start) -> int:
+        """Index in STAGES of the furthest stage that holds now (privileged state)."""
+        info = self.evaluate()
+        if bool(info["success"][0]):
+            return len(self.STAGES) - 1
+        if int(info["inserted"][0]) >= 1:
+            return self.STAGES.index("inserted_one")
+        return pick_stage(self, list(self.pegs.values()), start)

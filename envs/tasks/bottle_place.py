@@ -25,7 +25,8 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from contract.rotations import rot_y, rot_z
-from envs.tasks.common import GRIP, actor_matrix, material, quat_from_matrix, set_actor
+from envs.tasks.common import (GRIP, PICK_STAGES, actor_matrix, material, pick_stage, quat_from_matrix, set_actor,
+                               table_height)
 from envs.twin import PiperTwinEnv
 
 COLOURS = [[0.2, 0.6, 0.85, 1], [0.85, 0.9, 0.95, 1], [0.9, 0.2, 0.2, 1]]  # of the bottle's round parts
@@ -41,6 +42,9 @@ class BottlePlaceEnv(PiperTwinEnv):
     BODY_HALF = BODY[2]
     PARTS = [(0.013, 0.047, 0.007), (0.009, 0.066, 0.012), (0.0105, 0.081, 0.005)]
     MAT_HALF = (0.06, 0.06, 0.002)
+    #: evaluation diagnostics: the TCP within 5 cm of the bottle's centre (it is 14 cm long), grasping it, 2 cm
+    #: above its start, its axis upright (bottom down), success
+    STAGES = PICK_STAGES + ("upright", "placed")
 
     def _load_objects(self, options):
         b = self.scene.create_actor_builder()
@@ -88,3 +92,16 @@ class BottlePlaceEnv(PiperTwinEnv):
         still = float(self.bottle.linear_velocity[0].norm()) < 0.05
         return {"success": torch.tensor([bool(upright and on_mat and released and still)]),
                 "upright": torch.tensor([bool(upright)])}
+
+    def stage_start(self) -> list[float]:
+        """What :meth:`stage` compares with, taken right after reset: the bottle's height."""
+        return [table_height(self, self.bottle)]
+
+    def stage(self, start) -> int:
+        """Index in STAGES of the furthest stage that holds now (privileged state)."""
+        info = self.evaluate()
+        if bool(info["success"][0]):
+            return len(self.STAGES) - 1
+        if bool(info["upright"][0]):
+            return self.STAGES.index("upright")
+        return pick_stage(self, [self.bottle], start, reach=0.05)

@@ -94,3 +94,29 @@ def ring(builder, radius: float, wall: float, height: float, z0: float, rgba, n:
         half = [wall / 2, chord / 2, height / 2]
         builder.add_box_collision(pose, half_size=half, material=GRIP)
         builder.add_box_visual(pose, half_size=half, material=material(rgba))
+
+
+# ---- task stages (evaluation diagnostics from privileged state) ----------------------------------------------
+#: the stages every pick task shares, in order; a task appends its own before its last, "placed" (= success)
+PICK_STAGES = ("none", "reached", "grasped", "lifted")
+REACH, LIFT = 0.03, 0.02  # m: the TCP this close to an object's centre; an object this far above its start
+
+
+def table_height(env, actor) -> float:
+    """Height of an actor's centre above the table top (the tilted table's frame)."""
+    return float((np.linalg.inv(env.base_pose.to_transformation_matrix()) @ actor_matrix(actor))[2, 3])
+
+
+def pick_stage(env, actors, start_heights, reach: float = REACH) -> int:
+    """The furthest of PICK_STAGES that holds now for any of ``actors`` (index): 1 the TCP within ``reach`` of its
+    centre, 2 grasped, 3 its centre more than LIFT above ``start_heights`` (its own, from the episode start)."""
+    tcp = env.agent.tcp_pose.p[0].cpu().numpy()
+    stage = 0
+    for actor, h0 in zip(actors, start_heights):
+        if table_height(env, actor) > h0 + LIFT:
+            return 3
+        if bool(env.agent.is_grasping(actor)[0]):
+            stage = 2
+        elif stage < 1 and np.linalg.norm(actor.pose.p[0].cpu().numpy() - tcp) < reach:
+            stage = 1
+    return stage

@@ -28,8 +28,8 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from contract.rotations import rot_z
-from envs.tasks.common import (GRIP, SLOPE_HALF, actor_matrix, against_stop, build_slope, material, place_slope,
-                               set_actor, slope_angle)
+from envs.tasks.common import (GRIP, PICK_STAGES, SLOPE_HALF, actor_matrix, against_stop, build_slope, material,
+                               pick_stage, place_slope, set_actor, slope_angle, table_height)
 from envs.twin import PiperTwinEnv
 
 
@@ -38,6 +38,8 @@ class StackBlocksEnv(PiperTwinEnv):
     """The scene and success check of StackBlocks-v1 (the module's docstring); sizes in m."""
 
     BLOCK = 0.035  # edge of each cube (the PIPER opens 70 mm)
+    #: evaluation diagnostics: the TCP near the green block, grasping it, 2 cm above its start, success
+    STAGES = PICK_STAGES + ("placed",)
     SLOPE_HALF = SLOPE_HALF  # the inclined board's half-extents
 
     def _load_objects(self, options):
@@ -78,3 +80,13 @@ class StackBlocksEnv(PiperTwinEnv):
         still = float(self.blocks[1].linear_velocity[0].norm()) < 0.05
         success = bool(on_table and stacked and released and still)
         return {"success": torch.tensor([success]), "stacked": torch.tensor([bool(stacked)])}
+
+    def stage_start(self) -> list[float]:
+        """What :meth:`stage` compares with, taken right after reset: the green block's height."""
+        return [table_height(self, self.blocks[1])]
+
+    def stage(self, start) -> int:
+        """Index in STAGES of the furthest stage that holds now (privileged state)."""
+        if bool(self.evaluate()["success"][0]):
+            return len(self.STAGES) - 1
+        return pick_stage(self, [self.blocks[1]], start)

@@ -28,8 +28,8 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from contract.rotations import rot_z
-from envs.tasks.common import (GRIP, SLOPE_HALF, actor_matrix, against_stop, build_slope, material, place_slope, ring,
-                               set_actor, slope_angle)
+from envs.tasks.common import (GRIP, PICK_STAGES, SLOPE_HALF, actor_matrix, against_stop, build_slope, material,
+                               pick_stage, place_slope, ring, set_actor, slope_angle, table_height)
 from envs.twin import PiperTwinEnv
 
 
@@ -44,6 +44,8 @@ class StoringToysEnv(PiperTwinEnv):
     TOY_CLEAR_OF_STOP = 0.048  # from the board's stop to the toy's centre
     BOWL_R, BOWL_WALL, BOWL_H, BOWL_FLOOR = 0.055, 0.006, 0.035, 0.004  # inner radius, wall, height, floor
     SLOPE_HALF = SLOPE_HALF  # the inclined board's half-extents
+    #: evaluation diagnostics: the TCP near the toy, grasping it, 2 cm above its start, inside the bowl, success
+    STAGES = PICK_STAGES + ("in_bowl", "placed")
 
     def _load_objects(self, options):
         self.slope = build_slope(self.scene, [0.75, 0.6, 0.3, 1])
@@ -85,3 +87,16 @@ class StoringToysEnv(PiperTwinEnv):
         released = not bool(self.agent.is_grasping(self.toy)[0])
         still = float(self.toy.linear_velocity[0].norm()) < 0.05
         return {"success": torch.tensor([bool(inside and released and still)]), "in_bowl": torch.tensor([bool(inside)])}
+
+    def stage_start(self) -> list[float]:
+        """What :meth:`stage` compares with, taken right after reset: the toy's height."""
+        return [table_height(self, self.toy)]
+
+    def stage(self, start) -> int:
+        """Index in STAGES of the furthest stage that holds now (privileged state)."""
+        info = self.evaluate()
+        if bool(info["success"][0]):
+            return len(self.STAGES) - 1
+        if bool(info["in_bowl"][0]):
+            return self.STAGES.index("in_bowl")
+        return pick_stage(self, [self.toy], start)
