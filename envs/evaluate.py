@@ -1,12 +1,19 @@
 """Evaluation on a twin task: fixed seeds (identical initial states for every method), chunked execution,
-stop on success or at the task's step limit; success rate, mean episode length, inference latency, mp4 videos.
+stop on success or at the task's step limit; success rate (with its 95% Wilson interval), mean episode length,
+inference latency, per-episode diagnostics (IK failures, held steps, the furthest task stage), mp4 videos.
 
-    e3flow eval --checkpoint runs/stack_blocks --episodes 50 [--tilt-deg 10]
+    e3flow eval --checkpoint runs/stack_blocks --episodes 50 [--tilt-deg 10] [--workers 2]
+
+An episode's result depends only on its seed: the policy's noise comes from torch's global RNG, seeded with the
+episode's seed at its start, so ``workers`` (processes, each loading the checkpoint) changes nothing but the time.
 """
 
 from __future__ import annotations
 
 import json
+import math
+import multiprocessing as mp
+import os
 from pathlib import Path
 
 import cv2
@@ -16,8 +23,7 @@ import torch
 from mani_skill.utils.registration import REGISTERED_ENVS
 
 from contract.observation import ObservationHistory, to_policy_obs
-
-EVAL_SEED = 100_000  # evaluation seeds start here, far from the demonstration seeds
+from envs.seeds import EVAL_SEED  # noqa: F401  (re-exported: evaluation seeds start here)
 
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
@@ -28,25 +34,51 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
     writer.release()
 
 
-def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = None, record: int = 1,
-             tilt_deg: float = 0.0, seed: int = EVAL_SEED, max_steps: int | None = None) -> dict:
-    """The policy's chunks (``predict_action`` on the last ``n_obs_steps`` observations, ``n_action_steps``
-    actions executed each) from seeds seed, seed + 1, ...; the latency is the median of what predict_action
-    reports per chunk (its ``timing``)."""
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> list[float]:
+    """The Wilson score interval [lo, hi] of a success rate from ``successes`` of ``n`` trials (z = 1.96: 95%);
+    [0, 1] for no trials."""
+    if n <= 0:
+        return [0.0, 1.0]
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z / (1 + z * z / n) * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return [max(0.0, centre - half), min(1.0, centre + half)]
+
+
+def _held(twin, failures_before: int, target_before) -> int:
+    """1 when the step just taken did not execute its pose: the twin reported an IK failure for it and kept
+    its joint target (it holds the last target when the pose misses by more than it tracks). For a twin that
+    does not list its held steps itself (``ik_held``)."""
+    failures = getattr(twin, "ik_failures", None) or []
+    if len(failures) <= failures_before:
+        return 0
+    target = getattr(twin, "joint_target", None)
+    return int(target is not None and target_before is not None and np.array_equal(target, target_before))
+
+
+def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = None, record_below: int = 0,
+                 tilt_deg: float = 0.0, first_seed: int = 0) -> tuple[list[dict], list[float]]:
+    """The episode loop: one episode per seed -> (per-episode results, per-chunk latencies). Episodes from
+    seeds below ``record_below`` are written to ``out_dir`` as episode_{seed - first_seed:03d}.mp4."""
+    seeds = list(seeds)
+    record = out_dir is not None and any(s < record_below for s in seeds)
     env = gym.make(env_id, tilt_deg=tilt_deg, render_mode="rgb_array" if record else None)
-    limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
-    out_dir = Path(out_dir) if out_dir is not None else None
-    if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
+    twin = env.unwrapped
+    stages = getattr(twin, "STAGES", None)
     policy.eval()
     results, latencies = [], []
     history = ObservationHistory(policy.config.n_obs_steps)
     try:
-        for i in range(episodes):
-            obs, _ = env.reset(seed=seed + i)
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            torch.manual_seed(seed)  # the policy's noise: the same whichever process runs the episode
+            if hasattr(policy, "reset"):
+                policy.reset()
             history.reset()
+            start = twin.stage_start() if stages else None
+            stage = 0
             chunk: list[torch.Tensor] = []
-            frames, success, steps = [], False, 0
+            frames, success, steps, held = [], False, 0, 0
             while steps < limit:
                 history.push(to_policy_obs(obs))
                 if not chunk:  # a new chunk when the last one is used up
@@ -54,9 +86,14 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
                     latencies.append(out["timing"]["total_ms"])
                     chunk = list(out["action"].unbind(1))
                 action = chunk.pop(0)
+                failures_before = len(getattr(twin, "ik_failures", None) or [])
+                target_before = getattr(twin, "joint_target", None)
                 obs, _, terminated, truncated, info = env.step(action[0].cpu().numpy())
                 steps += 1
-                if out_dir is not None and i < record:
+                held += _held(twin, failures_before, target_before)
+                if stages:
+                    stage = max(stage, twin.stage(start))
+                if record and seed < record_below:
                     frames.append(env.render()[0].cpu().numpy())
                 if bool(info["success"][0]):
                     success = True
@@ -64,15 +101,83 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
                 if bool(terminated) or bool(truncated):
                     break
             if frames:
-                write_mp4(frames, out_dir / f"episode_{i:03d}.mp4")
-            results.append({"seed": seed + i, "success": success, "steps": steps})
+                write_mp4(frames, out_dir / f"episode_{seed - first_seed:03d}.mp4")
+            if getattr(twin, "ik_held", None) is not None:  # the twin's own record, where it keeps one
+                held = len(twin.ik_held)
+            results.append({"seed": seed, "success": success, "steps": steps,
+                            "ik_failures": len(getattr(twin, "ik_failures", None) or []), "steps_held": int(held),
+                            "steps_projected": len(getattr(twin, "ik_projected", None) or []),
+                            "stage": stages[stage] if stages else None})
     finally:
         env.close()
-    summary = {"env_id": env_id, "episodes": episodes, "tilt_deg": tilt_deg,
-               "success_rate": float(np.mean([r["success"] for r in results])) if results else 0.0,
-               "mean_episode_length": float(np.mean([r["steps"] for r in results])) if results else 0.0,
-               "latency_ms_per_chunk": float(np.median(latencies)) if latencies else None,
-               "episodes_detail": results}
+    return results, latencies
+
+
+def _worker(job: tuple) -> tuple[list[dict], list[float]]:
+    """One process's slice of the seeds, with the checkpoint it loads itself."""
+    from e3flow.policy import E3FlowPolicy  # envs may import e3flow; only the workers need the policy class
+
+    checkpoint, device, threads, kwargs = job
+    torch.set_num_threads(threads)
+    return run_episodes(E3FlowPolicy.from_pretrained(checkpoint, device=device), **kwargs)
+
+
+def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = None, record: int = 1,
+             tilt_deg: float = 0.0, seed: int = EVAL_SEED, max_steps: int | None = None, workers: int = 1,
+             checkpoint: str | Path | None = None, device: str | torch.device = "cpu") -> dict:
+    """The policy's chunks (``predict_action`` on the last ``n_obs_steps`` observations, ``n_action_steps``
+    actions executed each) from seeds seed, seed + 1, ...; the latency is the median of what predict_action
+    reports per chunk (its ``timing``). The first ``record`` episodes are written to ``out_dir`` as mp4.
+
+    ``workers`` > 1 runs the episodes in that many processes, each loading ``checkpoint`` (a folder with
+    config.json + model.safetensors) onto ``device`` with cpu_count // workers torch threads; the results are
+    those of one process, in seed order. ``policy`` may be None when ``checkpoint`` is given.
+    """
+    limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
+    out_dir = Path(out_dir) if out_dir is not None else None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    seeds = list(range(seed, seed + episodes))
+    common = dict(env_id=env_id, limit=limit, out_dir=out_dir, record_below=seed + record, tilt_deg=tilt_deg,
+                  first_seed=seed)
+    workers = max(1, min(int(workers), episodes))
+    if workers > 1:
+        if checkpoint is None:
+            raise ValueError("evaluate(workers > 1) needs checkpoint= (each worker process loads it)")
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        jobs = [(str(checkpoint), str(device), threads, dict(common, seeds=seeds[w::workers])) for w in range(workers)]
+        with mp.get_context("spawn").Pool(workers) as pool:
+            parts = pool.map(_worker, jobs)
+        results = sorted((r for part, _ in parts for r in part), key=lambda r: r["seed"])
+        latencies = [t for _, part in parts for t in part]
+    else:
+        if policy is None:
+            if checkpoint is None:
+                raise ValueError("evaluate needs a policy or checkpoint=")
+            from e3flow.policy import E3FlowPolicy
+
+            policy = E3FlowPolicy.from_pretrained(checkpoint, device=device)
+        results, latencies = run_episodes(policy, seeds=seeds, **common)
+    summary = summarise(results, latencies, getattr(REGISTERED_ENVS[env_id].cls, "STAGES", None))
+    summary = {"env_id": env_id, "episodes": episodes, "tilt_deg": tilt_deg, "workers": workers, **summary}
     if out_dir is not None:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def summarise(results: list[dict], latencies: list[float], stages: tuple[str, ...] | None = None) -> dict:
+    """Per-episode results -> the summary's rates, means, stage counts (episodes that reached at least each
+    stage, in the task's order) and ``episodes_detail`` (the results themselves)."""
+    n, wins = len(results), sum(bool(r["success"]) for r in results)
+
+    def mean(key):
+        return float(np.mean([r[key] for r in results])) if results else 0.0
+
+    reached = [stages.index(r["stage"]) for r in results if r.get("stage") in stages] if stages else []
+    return {"success_rate": wins / n if n else 0.0, "success_ci95": wilson_interval(wins, n),
+            "mean_episode_length": mean("steps"),
+            "latency_ms_per_chunk": float(np.median(latencies)) if latencies else None,
+            "mean_ik_failures": mean("ik_failures"), "mean_steps_held": mean("steps_held"),
+            "mean_steps_projected": mean("steps_projected"),
+            "stages": {name: sum(k >= i for k in reached) for i, name in enumerate(stages)} if stages else None,
+            "episodes_detail": results}
