@@ -6,7 +6,7 @@ import torch
 
 from contract.actions import matrix_to_action
 from robots.piper import READY_QPOS
-from robots.piper.kinematics import PiperIK
+from robots.piper.kinematics import PROJECT_POS, PROJECT_ROT, PiperIK
 
 
 def test_round_trip_over_random_reachable_chunks():
@@ -74,3 +74,58 @@ def test_a_branch_flip_between_waypoints_is_refused():
     np.testing.assert_allclose(ik.forward(flipped), ik.forward(q0 + [0, 0, 0, 0, 0, 0.3]), atol=1e-6)
     res = ik.solve(ik.forward(np.stack([q0, flipped])), q0, extra_seeds=flipped[None])
     assert not res.ok and res.message.startswith("pose 1 jumps"), res.message
+
+
+# ---- solve_nearest: the rule the twin and the deploy loop share for imperfect poses -----------------------------
+def bound_miss(ik, q, T):
+    pos, rot = ik.pose_error(q, np.broadcast_to(T, (*np.shape(q)[:-1], 4, 4)))
+    return np.hypot(pos / PROJECT_POS, rot / PROJECT_ROT)  # what solve_nearest's refinement minimises
+
+
+def test_a_pose_2_cm_out_of_reach_is_projected_onto_the_nearest_reachable_one():
+    ik = PiperIK()
+    lo, hi = ik.limits.numpy().T
+    T = ik.forward(READY_QPOS)
+    T[0, 3] += 0.064 + 0.02  # 6.4 cm ahead of the ready tcp (same orientation) is the edge of reach, measured
+    assert not ik.solve(T[None], READY_QPOS, extra_seeds=ik.nearby_seeds(T, 32)).ok  # out of reach from anywhere
+    res = ik.solve_nearest(T[None], READY_QPOS)
+    assert res.status == ("projected",) and not res.ok and "projected" in res.message
+    assert np.all(res.q >= lo) and np.all(res.q <= hi) and np.abs(res.q[0] - READY_QPOS).max() <= ik.max_step
+    pos, rot = ik.pose_error(res.q, T[None])
+    np.testing.assert_allclose([pos[0], rot[0]], [res.pos_err[0], res.rot_err[0]])  # the reported miss is FK's
+    assert pos[0] <= PROJECT_POS and rot[0] <= PROJECT_ROT
+    # the nearest found, up to the refinement's 15 iterations: no joints 0.005-0.02 rad around it come closer by more
+    # than 0.03 in the bound's metric (3 cm weighs like 20 deg: 0.03 = 0.9 mm or 0.6 deg), no atlas sample closer at all
+    m = bound_miss(ik, res.q[0], T)
+    rng = np.random.default_rng(0)
+    around = np.clip(res.q[0] + rng.normal(0, 1, (3000, 6)) * rng.choice([0.005, 0.01, 0.02], (3000, 1)), lo, hi)
+    assert bound_miss(ik, around, T).min() > m - 0.03
+    ik.nearby_seeds(T)
+    assert bound_miss(ik, ik._atlas[0], T).min() > m
+
+
+def test_a_pose_20_cm_out_of_reach_is_held_and_the_chunk_goes_on_from_there():
+    ik = PiperIK()
+    T = np.repeat(ik.forward(READY_QPOS)[None], 3, axis=0)
+    T[1, 0, 3] += 0.064 + 0.2
+    T[2, 1, 3] += 0.01  # reachable again: solved from the held joints
+    res = ik.solve_nearest(T, READY_QPOS)
+    assert res.status == ("exact", "held", "exact"), res.status
+    np.testing.assert_array_equal(res.q[1], res.q[0])
+    assert res.pos_err[1] > 0.1 and res.message.startswith("pose 1 of 3 is unreachable: held")
+    assert ik.solve_nearest(T[:1], READY_QPOS).ok
+
+
+def test_a_pose_only_reachable_past_a_joint_limit_is_projected_inside_the_limits():
+    """joint6 0.15 rad past its limit: the nearest reachable pose has joint6 at the limit, ~8.6 deg about the tool
+    axis short (joint 1 and 4 buy back a few degrees); the other wrist branch would be a jump."""
+    ik = PiperIK()
+    lo, hi = ik.limits.numpy().T
+    q_past = READY_QPOS.copy()
+    q_past[5] = hi[5] + 0.15
+    seed = q_past.copy()
+    seed[5] = hi[5] - 0.05
+    res = ik.solve_nearest(ik.forward(q_past)[None], seed)
+    assert res.status == ("projected",)
+    assert np.all(res.q >= lo) and np.all(res.q <= hi) and res.q[0, 5] == pytest.approx(hi[5])
+    assert res.pos_err[0] < 0.005 and np.radians(3) < res.rot_err[0] < 0.15
