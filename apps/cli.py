@@ -113,6 +113,8 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="folder for summary.json and videos (default: RUN/eval)")
     p.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many steps (default: the task's)")
     p.add_argument("--device", default="auto", help=DEVICE_HELP)
+    p.add_argument("--workers", type=int, default=1,
+                   help="processes running the episodes, each loading the checkpoint (the same results as one)")
 
 
 @command("eval", "evaluate a checkpoint on its twin task; prints and writes a JSON summary", _eval_arguments)
@@ -125,10 +127,12 @@ def _eval(args: argparse.Namespace) -> int:
         if not cfg_file.is_file():
             raise UserError(f"--checkpoint {run}: no train_config.json, so pass --task")
         task = TrainConfig.from_json(cfg_file).task
-    policy = E3FlowPolicy.from_pretrained(folder, device=resolve_device(args.device))
+    if args.workers < 1:
+        raise UserError(f"--workers {args.workers}: must be at least 1")
     out = Path(args.out) if args.out else run / "eval"
-    summary = evaluate(policy, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
-                       max_steps=args.max_steps)
+    summary = evaluate(None, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
+                       max_steps=args.max_steps, workers=args.workers, checkpoint=folder,
+                       device=resolve_device(args.device))
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=2))
     return 0
 
