@@ -113,7 +113,10 @@ class PiperTwinEnv(BaseEnv):
         self._joint_target = READY_QPOS.copy()
         self.smoother = Smoother(READY_QPOS)
         self._substep_targets: list[np.ndarray] = []  # arm drive targets of the coming physics steps
-        self.ik_failures: list[tuple[int, str]] = []  # (step, message) of every pose the arm could not reach
+        self.ik_failures: list[tuple[int, str]] = []  # (step, message) of every pose the arm could not reach exactly
+        self.ik_projected: list[int] = []  # steps whose pose was projected onto the nearest reachable one
+        self.ik_projection_errors: list[tuple[float, float]] = []  # their (position m, rotation rad) misses
+        self.ik_held: list[int] = []  # steps whose pose was too far off: the arm held its target
         self._initialize_objects(options)
 
     def _initialize_objects(self, options: dict):
@@ -121,7 +124,8 @@ class PiperTwinEnv(BaseEnv):
 
     # ---- actions -------------------------------------------------------------------------------------------
     def pose_to_joint_action(self, action) -> np.ndarray:
-        """10-D world-frame TCP pose -> 7-D joint action; holds the last target when the pose is unreachable."""
+        """10-D world-frame TCP pose -> 7-D joint action: the exact IK solution, else the nearest reachable pose's
+        within PiperIK.solve_nearest's bound (``ik_projected``), else the last target held (``ik_held``)."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (10,):
             raise ValueError(f"pose action must have 10 values, got shape {np.asarray(action).shape}")
@@ -130,17 +134,19 @@ class PiperTwinEnv(BaseEnv):
         except ValueError as e:  # a non-finite or degenerate pose never reaches the IK and the smoother
             raise ValueError(f"step {int(self._elapsed_steps[0])}: {e}") from None
         T = np.linalg.inv(self.base_pose.to_transformation_matrix()) @ T_world
-        result = self.ik.solve(T[None], self._joint_target)
-        if not result.ok:  # a second try from the ready pose too; the step limit still forbids jumps
-            result = self.ik.solve(T[None], self._joint_target, extra_seeds=READY_QPOS[None])
+        # the deploy loop's rule (PiperIK.solve_nearest): exact, else projected onto the nearest pose the solver
+        # reaches within 3 cm / 20 deg and the step limit, else hold
+        result = self.ik.solve_nearest(T[None], self._joint_target)
         self.last_ik = result
-        # Near the edge of the workspace the solver can stall a little short of its tolerance: in the twin a
-        # pose within 1 cm / 5 deg (and no jump) is still tracked; the real-arm deploy path is strict.
-        close = result.pos_err[0] < 0.01 and result.rot_err[0] < math.radians(5) and "jumps" not in result.message
-        if result.ok or close:
-            self._joint_target = result.q[0]
-        if not result.ok:
-            self.ik_failures.append((int(self._elapsed_steps[0]), result.message))
+        step, status = int(self._elapsed_steps[0]), result.status[0]
+        self._joint_target = result.q[0]  # a held pose's is the previous target
+        if status != "exact":
+            self.ik_failures.append((step, result.message))
+        if status == "projected":
+            self.ik_projected.append(step)
+            self.ik_projection_errors.append((float(result.pos_err[0]), float(result.rot_err[0])))
+        elif status == "held":
+            self.ik_held.append(step)
         return np.concatenate([self._joint_target, [a[9]]]).astype(np.float32)
 
     @property

@@ -61,9 +61,29 @@ def test_pose_actions_move_the_tcp_there(env):
     far[:3] = [1.5, 0, 0.5]
     env.step(far)
     assert u.ik_failures and "unreachable" in u.ik_failures[-1][1]  # reported, and the arm holds still
+    assert u.ik_held == [u.ik_failures[-1][0]] and u.ik_projected == []
     np.testing.assert_allclose(u.tcp_matrix()[:3, 3], target, atol=3e-3)
     with pytest.raises(ValueError, match="10 values"):
         env.step(np.zeros(7))
+
+
+def test_a_pose_action_out_of_reach_moves_the_arm_to_the_nearest_reachable_pose(env):
+    """3 cm past the edge of reach (this orientation; the IK misses it by 12 mm, which the twin used to hold on):
+    projected onto the nearest reachable pose, 2 mm / 2 deg off, and the arm goes there."""
+    env.reset(seed=1)
+    u = env.unwrapped
+    T = u.tcp_matrix()
+    start, edge, beyond = np.array([0.28, 0.22, 0.08]), np.array([0.28, 0.2757, 0.08]), np.array([0.28, 0.3057, 0.08])
+    for s in np.linspace(0, 1, 12)[1:]:
+        env.step(np.concatenate([(1 - s) * T[:3, 3] + s * start, T[:3, 0], T[:3, 1], [0.03]]))
+    n = len(u.ik_failures)
+    for _ in range(12):
+        obs, *_ = env.step(np.concatenate([beyond, T[:3, 0], T[:3, 1], [0.03]]))
+    assert len(u.ik_failures) - n == len(u.ik_projected) >= 10 and u.ik_held == []
+    pos, rot = np.array(u.ik_projection_errors).T
+    assert pos.max() < 5e-3 and rot.max() < np.radians(3)
+    tcp = obs["robot0_eef_pos"][0].numpy()
+    assert tcp[1] > edge[1] and np.linalg.norm(tcp - beyond) < 6e-3, tcp
 
 
 def test_pose_actions_follow_the_deploy_smoother(env, monkeypatch):
