@@ -1,7 +1,8 @@
 """The deploy loop, one code path for the real PIPER and its twin:
 
-    observation -> policy chunk (n_action_steps 10-D poses) -> IK (seeded from the commanded joints; an
-    unreachable chunk is reported and not executed) -> ruckig at 200 Hz -> safety layer -> backend
+    observation -> policy chunk (n_action_steps 10-D poses) -> IK (seeded from the commanded joints; a pose it
+    misses is projected onto the nearest reachable one within 3 cm / 20 deg, else held; a chunk of held poses only
+    is reported and not executed) -> ruckig at 200 Hz -> safety layer -> backend
 
 Ends after ``max_steps`` policy steps, on success (twin), or on a SafetyError (a limit, a jump, stale data, a
 jam: measured joints far from their command), an exception or Ctrl-C - also one raised by ``connect()`` or
@@ -69,7 +70,9 @@ class SimClock:
 class RunResult:
     steps: int = 0  # policy steps executed
     chunks: int = 0
-    refused_chunks: list = field(default_factory=list)  # (step, IK message)
+    refused_chunks: list = field(default_factory=list)  # (step, IK message): every pose held, nothing executed
+    projected_poses: list = field(default_factory=list)  # steps executed at the nearest reachable pose
+    held_poses: list = field(default_factory=list)  # steps held inside an executed chunk (a pose too far off)
     success: bool = False
     stopped_by: str = ""  # "" = finished normally, else the exception that stopped the arm
     parked: bool = False  # the measured joints reached the park pose (then the motors were disabled)
@@ -173,7 +176,8 @@ class DeployLoop:
             while result.steps < max_steps and not self.is_success():
                 history.push(self.observe())
                 chunk = self._chunk(history, result)
-                ik = self.ik.solve(self._to_base(chunk), self.q_cmd)
+                # the twin's rule too: exact, else the nearest reachable pose within 3 cm / 20 deg, else hold
+                ik = self.ik.solve_nearest(self._to_base(chunk), self.q_cmd)
                 result.chunks += 1
                 # The arm held its last target while the policy and the IK ran; on a wall clock that took time, so
                 # the smoother restarts at rest there (in sim time nothing passed and the motion simply continues).
@@ -181,11 +185,13 @@ class DeployLoop:
                     self.smoother.reset(self.q_cmd)
                 self._t_next = self.clock.now()
                 self.safety.commanded(self._t_next)
-                if not ik.ok:  # not executed: hold, observe again, ask for a new chunk
+                if all(st == "held" for st in ik.status):  # nothing to execute: hold, observe, ask again
                     result.refused_chunks.append((result.steps, ik.message))
                     self._hold()
                     result.steps += 1
                     continue
+                result.projected_poses += [result.steps + k for k, st in enumerate(ik.status) if st == "projected"]
+                result.held_poses += [result.steps + k for k, st in enumerate(ik.status) if st == "held"]
                 self._execute(ik.q, np.clip(chunk[:, 9], FINGER_SQUEEZE, FINGER_OPEN), result, max_steps)
             result.success = bool(self.is_success())
         except BaseException as e:  # noqa: BLE001 - Ctrl-C and SystemExit too: the arm is parked below either way

@@ -244,6 +244,26 @@ def test_unreachable_chunk_is_refused_and_the_arm_parks(env):
     np.testing.assert_allclose(env.unwrapped.agent.robot.get_qpos()[0, :6].numpy(), READY_QPOS, atol=0.02)
 
 
+def test_a_chunk_past_the_edge_of_reach_is_executed_at_the_nearest_reachable_poses(env):
+    """The twin's rule on the deploy path (PiperIK.solve_nearest): poses 3 cm past the edge of reach are projected
+    onto the nearest reachable ones (2 mm / 2 deg off) and executed, not refused."""
+    env.reset(seed=1)
+    T0 = env.unwrapped.tcp_matrix()
+    start, beyond = np.array([0.28, 0.22, 0.08]), np.array([0.28, 0.3057, 0.08])
+    poses = []
+    for s in np.linspace(0, 1, 16):
+        T = T0.copy()
+        T[:3, 3] = (1 - s) * T0[:3, 3] + s * start
+        poses.append(matrix_to_action(T, 0.03))
+    T[:3, 3] = beyond
+    loop = twin_loop(env, ScriptedPolicy(poses + [matrix_to_action(T, 0.03)] * 16))
+    loop.park = lambda: None
+    result = loop.run(max_steps=32)
+    assert result.stopped_by == "" and result.steps == 32 and not result.refused_chunks and not result.held_poses
+    assert result.projected_poses and min(result.projected_poses) >= 16
+    assert np.linalg.norm(env.unwrapped.tcp_matrix()[:3, 3] - beyond) < 6e-3
+
+
 class FrozenFeedback(TwinBackend):
     """The twin, but its joint feedback stops updating after ``n`` reads (a cable pulled out)."""
 
