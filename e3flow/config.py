@@ -33,6 +33,9 @@ class E3FlowConfig(DictConfig):
     """MeanFlow / alpha-Flow: fraction of training samples with r < t (the rest are plain flow matching)."""
     alpha: float = 0.5
     """alpha-Flow: interpolation between trajectory flow matching (1) and MeanFlow (-> 0)."""
+    image_crop: int | None = 76
+    """Wrist images larger than this are centre-cropped to image_crop x image_crop (no resizing); training's
+    random crop (DemoDataset augment) has the same size, so the network sees one image scale. None: no crop."""
     fusion: str = "fem"
     """Image fusion: 'fem', 'cat', 'none' (point cloud only). The source of truth for network.fusion."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
@@ -48,6 +51,8 @@ class E3FlowConfig(DictConfig):
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
             raise ValueError(f"E3FlowConfig: n_obs_steps - 1 + n_action_steps ({self.n_obs_steps - 1 + self.n_action_steps})"
                              f" exceeds horizon ({self.horizon})")
+        if self.image_crop is not None and self.image_crop < 8:
+            raise ValueError(f"E3FlowConfig.image_crop must be None or >= 8 pixels, got {self.image_crop}")
         if self.num_inference_steps is not None and self.num_inference_steps < 1:
             raise ValueError("E3FlowConfig.num_inference_steps must be >= 1")
         if self.method in ("ddpm", "ddim") and self.steps > self.num_train_timesteps:

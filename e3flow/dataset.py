@@ -14,6 +14,11 @@ Memory (``in_memory``): None (auto) holds every array of the selected demos in R
 (from the file's metadata) times the processes of this machine that each load a copy (torchrun's LOCAL_WORLD_SIZE)
 stay under a quarter of the available RAM (MemAvailable of /proc/meminfo); else every sample is read from the file,
 opened once in each process that reads (a DataLoader worker opens its own, never a handle inherited over fork).
+
+Point graphs (``point_graph``, a function of centred positions (B, N, 3) -> (B, G) integers, e.g. the encoder's
+``first_level_graph``): computed once per frame at loading, for each of the To centres a frame is seen from (the
+gripper of that frame or of a later one in the window), and returned as "point_graph" (To, G). They depend only on
+distances to the gripper, which the yaw augmentation about it keeps, so they hold for the augmented cloud too.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import contextlib
 import math
 import os
 from pathlib import Path
+from typing import Callable
 
 import h5py
 import numpy as np
@@ -69,7 +75,8 @@ def _file_key(key: str) -> str:
 class DemoDataset(torch.utils.data.Dataset):
     def __init__(self, path: str | Path, horizon: int = 16, n_obs_steps: int = 2, n_demos: int | None = None,
                  seed: int = 0, split: str = "train", augment: bool = False, max_yaw_deg: float = 90.0,
-                 crop: int = 76, in_memory: bool | None = None, sample_noise: bool = False):
+                 crop: int = 76, in_memory: bool | None = None, sample_noise: bool = False,
+                 point_graph: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.path, self.horizon, self.n_obs_steps = Path(path), horizon, n_obs_steps
         self.augment, self.max_yaw, self.crop = augment, math.radians(max_yaw_deg), crop
         self.seed, self.epoch, self.sample_noise = seed, 0, sample_noise
@@ -84,6 +91,7 @@ class DemoDataset(torch.utils.data.Dataset):
             self.in_memory = self.fits_in_memory(f, self.names) if in_memory is None else in_memory
             demos = [self._load(f, name) for name in self.names]  # every array checked once, kept if in_memory
         self.lengths = [len(demo["action"]) for demo in demos]
+        self.graphs = None if point_graph is None else [self._graphs(demo, point_graph) for demo in demos]
         self.demos = demos if self.in_memory else None
         self.index = [(d, t) for d, T in enumerate(self.lengths) for t in range(-(n_obs_steps - 1), T - n_obs_steps + 1)]
 
@@ -134,6 +142,21 @@ class DemoDataset(torch.utils.data.Dataset):
                 raise ValueError(f"{self.path}: data/{name}/{_file_key(key)} holds NaN or inf (first at step {step})")
         return out
 
+    @torch.no_grad()
+    def _graphs(self, demo: dict, point_graph, chunk: int = 32) -> np.ndarray:
+        """(To, T, G) int16: [o, f] = point_graph of frame f centred on the gripper of frame min(f + o, T - 1)."""
+        pos = torch.from_numpy(demo["point_cloud"][..., :3].astype(np.float32))
+        eef = torch.from_numpy(demo["robot0_eef_pos"].astype(np.float32))
+        T, N = pos.shape[:2]
+        if N > np.iinfo(np.int16).max:
+            raise ValueError(f"{self.path}: point graphs are stored as int16; clouds of {N} points are too large")
+        out = []
+        for o in range(self.n_obs_steps):
+            centre = eef[torch.clamp(torch.arange(T) + o, max=T - 1)]
+            out.append(torch.cat([point_graph(pos[i:i + chunk] - centre[i:i + chunk, None])
+                                  for i in range(0, T, chunk)]))
+        return torch.stack(out).to(torch.int16).numpy()  # indices < 32768 points
+
     def __len__(self) -> int:
         return len(self.index)
 
@@ -160,6 +183,9 @@ class DemoDataset(torch.utils.data.Dataset):
         sample = {k: self._window(d, k, t, To).astype(np.float32) for k in OBS_KEYS if k != "robot0_eye_in_hand_image"}
         image = self._window(d, "robot0_eye_in_hand_image", t, To).astype(np.float32) / 255.0
         sample["action"] = self._window(d, "action", t, self.horizon).astype(np.float32)
+        if self.graphs is not None:
+            frames = np.clip(np.arange(t, t + To), 0, self.lengths[d] - 1)
+            sample["point_graph"] = self.graphs[d][frames[-1] - frames, frames]  # (To, G): each seen from the last
         rng = np.random.default_rng((self.seed, self.epoch, i))  # this sample's own draws (module docstring)
         if self.augment:
             sample, image = self._augment(sample, image, rng)
@@ -171,7 +197,8 @@ class DemoDataset(torch.utils.data.Dataset):
 
     def _augment(self, s: dict, image: np.ndarray, rng: np.random.Generator):
         """Rotation about the current gripper (yaw about world z), applied to cloud, proprio and actions alike;
-        a random crop of the wrist image, resized back by padding-free nearest sampling."""
+        a random crop (crop x crop pixels, no resizing) of the wrist image: the policy centre-crops every larger
+        image to the same size (E3FlowConfig.image_crop), so the image scale is the same at training and test."""
         R = _rot_z(rng.uniform(-self.max_yaw, self.max_yaw))
         c = s["robot0_eef_pos"][-1].copy()
         s["point_cloud"][..., :3] = (s["point_cloud"][..., :3] - c) @ R.T + c
@@ -183,11 +210,9 @@ class DemoDataset(torch.utils.data.Dataset):
         a[:, :3] = (a[:, :3] - c) @ R.T + c
         a[:, 3:6] = a[:, 3:6] @ R.T
         a[:, 6:9] = a[:, 6:9] @ R.T
-        H = image.shape[1]
-        y0, x0 = rng.integers(0, H - self.crop + 1, 2)
-        idx = np.round(np.linspace(0, self.crop - 1, H)).astype(int)
-        image = image[:, y0 + idx][:, :, x0 + idx]
-        return s, image
+        H, W = image.shape[1:3]
+        y0, x0 = rng.integers(0, H - self.crop + 1), rng.integers(0, W - self.crop + 1)
+        return s, image[:, y0: y0 + self.crop, x0: x0 + self.crop]
 
     def normalizer_stats(self) -> dict:
         """Everything Normalizer.fit needs, from this split's samples (cloud subsampled to keep it light)."""

@@ -132,6 +132,17 @@ def validate_observation(obs: dict, cfg: E3FlowConfig, needs_image: bool) -> Non
             raise ValueError(f"observation {key!r} contains NaN or inf")
 
 
+def centre_crop(image: torch.Tensor, size: int | None) -> torch.Tensor:
+    """(..., H, W) -> (..., size, size) centre crop; images already at most size pass unchanged."""
+    H, W = image.shape[-2:]
+    if size is None or (H <= size and W <= size):
+        return image
+    if H < size or W < size:
+        raise ValueError(f"wrist image is {H}x{W}: it must be at least image_crop = {size} pixels on each side")
+    y0, x0 = (H - size) // 2, (W - size) // 2
+    return image[..., y0: y0 + size, x0: x0 + size]
+
+
 class E3FlowPolicy(nn.Module):
     def __init__(self, config: E3FlowConfig):
         super().__init__()
@@ -151,10 +162,18 @@ class E3FlowPolicy(nn.Module):
             return irreps_to_action(self.network.denoise(x, t, prepared=prepared))
         return velocity
 
+    def _encode(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw observation (B, To, *) on the policy's device -> (condition, centre (B, 3)); the same at training
+        and inference: wrist image centre-cropped to image_crop, normalised, encoded."""
+        if "robot0_eye_in_hand_image" in obs:
+            obs = {**obs, "robot0_eye_in_hand_image": centre_crop(obs["robot0_eye_in_hand_image"], self.config.image_crop)}
+        net_obs, center = self.normalizer.observation(obs)
+        return self.network.encode(**net_obs, point_graph=obs.get("point_graph")), center
+
     def _device_dtype(self, obs):
         p = next(self.parameters())
-        return {k: v.to(device=p.device, dtype=p.dtype) if torch.is_tensor(v) and v.is_floating_point() else v
-                for k, v in obs.items()}
+        return {k: (v.to(device=p.device, dtype=p.dtype) if v.is_floating_point() else v.to(p.device))
+                if torch.is_tensor(v) else v for k, v in obs.items()}
 
     @torch.inference_mode()  # cpu preset RF-10 chunk 106 -> 96 ms against no_grad, measured side by side
     def predict_action(self, obs: dict, noise: torch.Tensor | None = None,
@@ -168,8 +187,7 @@ class E3FlowPolicy(nn.Module):
         caller_device = obs["robot0_eef_pos"].device
         obs = self._device_dtype(obs)
         t0 = time.perf_counter()
-        net_obs, center = self.normalizer.observation(obs)
-        cond = self.network.encode(**net_obs)
+        cond, center = self._encode(obs)
         t1 = time.perf_counter()
         B, T = center.shape[0], self.config.horizon
         if noise is None:
@@ -212,17 +230,16 @@ class E3FlowPolicy(nn.Module):
 
     # ---- training ----------------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
-        """batch = obs (B, To, *) + "action" (B, horizon, 10), optionally "noise" (B, horizon, 10) and "noise_times"
-        (B, 3) -> (loss, info)."""
+        """batch = obs (B, To, *) + "action" (B, horizon, 10), optionally "noise" (B, horizon, 10), "noise_times"
+        (B, 3) and "point_graph" (B, To, G), the first encoder level's graph (DemoDataset) -> (loss, info)."""
         if "action" not in batch:
             raise KeyError("batch is missing 'action'")
         if batch["action"].shape[1:] != (self.config.horizon, ACTION_DIM):
             raise ValueError(f"batch 'action' must be (B, {self.config.horizon}, 10), got {tuple(batch['action'].shape)}")
         validate_observation(batch, self.config, self.network.image is not None)
         batch = self._device_dtype(batch)
-        net_obs, center = self.normalizer.observation(batch)
+        cond, center = self._encode(batch)
         a = self.normalizer.action(batch["action"], center)
-        cond = self.network.encode(**net_obs)
         # the batch's own per-sample noise when the data draws it (DemoDataset(sample_noise=True)), else drawn here
         x0 = batch["noise"] if "noise" in batch else torch.randn_like(a)
         loss = self.method.loss(self._model(cond), a, x0, batch.get("noise_times"))

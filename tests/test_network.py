@@ -21,7 +21,14 @@ from e3flow.model.irreps import (
     wigner_matrix,
 )
 from e3flow.model.network import E3FlowNetwork, NetworkConfig
-from e3flow.model.point_encoder import PointCloudEncoder, SO2Linear, farthest_point_sampling, knn
+from e3flow.model.point_encoder import (
+    EdgeAttention,
+    PointCloudEncoder,
+    SO2Linear,
+    farthest_point_sampling,
+    first_level_graph,
+    knn,
+)
 from e3flow.model.proprio import action_to_irreps, irreps_to_action, proprio_to_irreps
 from e3flow.model.unet import EFiLM, SphericalTemporalUNet
 
@@ -111,6 +118,41 @@ def test_fps_and_knn():
     d = torch.cdist(pos[:, :10], pos)
     d[:, torch.arange(10), torch.arange(10)] = float("inf")
     assert torch.equal(nbr.sort(-1).values, d.topk(4, largest=False).indices.sort(-1).values)
+
+
+@pytest.mark.parametrize("c_dst", [5, 0], ids=["graph-level", "pooling"])
+def test_scalar_edge_attention_is_the_general_one_on_scalar_inputs(c_dst):
+    """forward_scalar (the first level's fast path) == forward on features whose l >= 1 blocks are zero: outputs
+    and every gradient, with a coincident point (an edge without direction) among the edges."""
+    attn = randomise(EdgeAttention(LMAX, 4, c_dst, 8, 4, 8, 2.0))
+    s_src, vec = torch.randn(2, 6, 5, 4, requires_grad=True), torch.randn(2, 6, 5, 3)
+    vec[0, 0, 0] = 0.0
+    s_dst = torch.randn(2, 6, c_dst, requires_grad=True) if c_dst else None
+    lift = lambda s: torch.cat([s.unsqueeze(-2), s.new_zeros(*s.shape[:-1], 8, s.shape[-1])], dim=-2)
+    general = attn(lift(s_src), None if s_dst is None else lift(s_dst), vec)
+    fast = attn.forward_scalar(s_src, s_dst, vec)
+    assert general[..., 1:, :].abs().max() > 1e-3  # the messages do carry l >= 1 parts
+    assert rel_err(fast, general) < TOL
+    w = torch.randn_like(general)
+    inputs = [s_src] + ([s_dst] if c_dst else []) + list(attn.parameters())
+    g_general = torch.autograd.grad((general * w).sum(), inputs, allow_unused=True)
+    g_fast = torch.autograd.grad((fast * w).sum(), inputs, allow_unused=True)
+    for a, b, x in zip(g_general, g_fast, inputs):
+        a, b = (torch.zeros_like(x) if g is None else g for g in (a, b))
+        assert (a - b).abs().max() < 1e-9 * max(1.0, a.abs().max().item())
+
+
+def test_precomputed_first_level_graph_gives_the_same_features_and_survives_rotation():
+    enc = small_encoder()
+    cloud, center = torch.randn(3, 90, 6), torch.randn(3, 3) * 0.2
+    graph = first_level_graph(cloud[..., :3] - center[:, None], 64, 8)
+    assert graph.shape == (3, enc.graph_size(90))
+    assert rel_err(enc(cloud, center, graph), enc(cloud, center)) == 0.0
+    # the graph depends only on distances to the centre: the same indices after a rotation about it
+    R = o3.rand_matrix()
+    assert torch.equal(first_level_graph((cloud[..., :3] - center[:, None]) @ R.T, 64, 8), graph)
+    with pytest.raises(ValueError, match="point_graph must be"):
+        enc(cloud, center, graph[:, :-1])
 
 
 def small_encoder(**kw):

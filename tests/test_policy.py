@@ -217,3 +217,19 @@ def test_training_works_after_inference_filled_the_constant_caches():
     loss, _ = policy.forward({**observation(B=2), "action": torch.randn(2, policy.config.horizon, 10)})
     loss.backward()  # raised "Inference tensors cannot be saved for backward" before irreps._cached
     assert torch.isfinite(loss) and any(p.grad is not None for p in policy.network.parameters())
+
+
+def test_wrist_image_is_centre_cropped_to_the_training_crop_at_inference():
+    """Training crops 76 of 84 pixels at random (DemoDataset), so inference sees the centre 76 x 76: an 84-px frame
+    and its centre crop give the same actions, and a differently scaled (resized) frame does not."""
+    policy = randomise(tiny_policy())
+    assert policy.config.image_crop == 76
+    obs, noise = observation(), torch.randn(2, 16, 10)
+    full = policy.predict_action(obs, noise=noise)["action"]
+    cropped = dict(obs, robot0_eye_in_hand_image=obs["robot0_eye_in_hand_image"][..., 4:80, 4:80])
+    torch.testing.assert_close(policy.predict_action(cropped, noise=noise)["action"], full, rtol=0, atol=1e-6)
+    resized = torch.nn.functional.interpolate(obs["robot0_eye_in_hand_image"].flatten(0, 1), size=76).unflatten(0, (2, 2))
+    assert not torch.allclose(policy.predict_action(dict(obs, robot0_eye_in_hand_image=resized), noise=noise)["action"],
+                              full, atol=1e-4)
+    with pytest.raises(ValueError, match="at least image_crop"):
+        policy.predict_action(dict(obs, robot0_eye_in_hand_image=obs["robot0_eye_in_hand_image"][..., :60]))

@@ -83,12 +83,13 @@ def _wigner_map(lmax: int, dtype, device) -> torch.Tensor:
     return _cached(("map", lmax, dtype, device), build)
 
 
-def wigner_matrix(R: torch.Tensor, lmax: int) -> torch.Tensor:
+def wigner_matrix(R: torch.Tensor, lmax: int, columns: list[int] | None = None) -> torch.Tensor:
     """Block-diagonal Wigner-D (..., n, n), n = (lmax+1)^2, of rotations R (..., 3, 3): exactly e3nn's matrices.
 
     Closed form, no matrix exponentials: D_1 = R in e3nn's basis and D_2 = Q^T (R x R) Q with Q the
     Clebsch-Gordan isometry, both read off [1, R, R x R] by one small matmul. A full matrix (zeros included)
     makes every rotation of features a single batched matmul, 2.5-4x faster on CPU than one per degree.
+    ``columns`` computes only those columns: (..., n, len(columns)).
     """
     if lmax > 2:
         raise NotImplementedError("closed-form Wigner matrices are implemented up to lmax = 2")
@@ -96,7 +97,11 @@ def wigner_matrix(R: torch.Tensor, lmax: int) -> torch.Tensor:
     flat = R.flatten(-2)
     feats = torch.cat([R.new_ones(*lead, 1), flat, (flat.unsqueeze(-1) * flat.unsqueeze(-2)).flatten(-2)], dim=-1)
     n = num_coefficients(lmax)
-    return (feats @ _wigner_map(lmax, R.dtype, R.device)).unflatten(-1, (n, n))
+    wmap = _wigner_map(lmax, R.dtype, R.device)
+    if columns is not None:
+        wmap = _cached(("map", lmax, R.dtype, R.device, tuple(columns)),
+                       lambda: wmap.unflatten(-1, (n, n))[..., columns].flatten(-2).contiguous())
+    return (feats @ wmap).unflatten(-1, (n, -1))
 
 
 def m_major_order(lmax: int) -> list[int]:

@@ -103,13 +103,17 @@ class E3FlowNetwork(nn.Module):
         self.unet = SphericalTemporalUNet(cfg.lmax, ACTION_CHANNELS, self.cond_channels, cfg.unet_down_dims,
                                           cfg.unet_kernel, cfg.time_dim, cfg.n_times)
 
-    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center) -> torch.Tensor:
-        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + 4)). See module docstring."""
+    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None) -> torch.Tensor:
+        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + 4)). See module docstring.
+
+        point_graph (B, To, G) or None: the first encoder level's graph of each cloud (PointCloudEncoder.forward).
+        """
         B, To = point_cloud.shape[:2]
         if To != self.cfg.n_obs_steps:
             raise ValueError(f"expected {self.cfg.n_obs_steps} observation steps, got {To}")
         flat_center = center.repeat_interleave(To, dim=0)
-        f = self.points(point_cloud.flatten(0, 1), flat_center)  # (B*To, n, C)
+        graph = None if point_graph is None else point_graph.flatten(0, 1)
+        f = self.points(point_cloud.flatten(0, 1), flat_center, graph)  # (B*To, n, C)
         tokens = pooled = None
         if self.image is not None:
             if image is None:

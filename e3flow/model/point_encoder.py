@@ -59,6 +59,27 @@ def knn(query: torch.Tensor, pos: torch.Tensor, k: int, exclude_self: torch.Tens
     return d.topk(k, dim=-1, largest=False).indices
 
 
+def sample_and_group(pos: torch.Tensor, m: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """One level's graph on pos (B, N, 3): m farthest-point samples (B, m) and their k nearest other points
+    (B, m, k'), k' = min(k, N - 1). Both depend only on the distances between the points and to the origin, so
+    they are the same after a rotation about the origin (the gripper): the dataset computes the first level's
+    once per frame (:func:`first_level_graph`) instead of in every training step."""
+    sel = farthest_point_sampling(pos, m)
+    return sel, knn(gather_points(pos, sel), pos, k, exclude_self=sel)
+
+
+def first_level_graph(pos: torch.Tensor, m: int, k: int) -> torch.Tensor:
+    """:func:`sample_and_group` packed into one integer tensor (B, m * (1 + k')): samples, then neighbours."""
+    sel, nbr = sample_and_group(pos, m, k)
+    return torch.cat([sel, nbr.flatten(1)], dim=1)
+
+
+def unpack_graph(graph: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse of :func:`first_level_graph`: (B, m * (1 + k)) -> sel (B, m), nbr (B, m, k), as int64."""
+    graph = graph.long()
+    return graph[:, :m], graph[:, m:].unflatten(1, (m, -1))
+
+
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """x (B, N, *F) at idx (B, *I) -> (B, *I, *F)."""
     B, N = x.shape[:2]
@@ -159,14 +180,42 @@ class EdgeAttention(nn.Module):
         from_edge = to_edge.permute(0, 1, 4, 2, 3).reshape(B, M, n, k * n)
         return from_edge @ h.reshape(B, M, k * n, self.hidden)
 
+    def forward_scalar(self, s_src: torch.Tensor, s_dst: torch.Tensor | None, vec: torch.Tensor) -> torch.Tensor:
+        """forward() for inputs with only l = 0 features: s_src (B, M, k, C_src), s_dst (B, M, C_dst) or None.
+
+        The same function as forward() on x whose l >= 1 blocks are zero, at a fraction of its cost: a scalar is
+        the same in every frame, so only the invariant m = 0 components of the edge-frame message are nonzero
+        (the m > 0 maps have no bias), and rotating those back to the world frame needs only the m = 0 columns of
+        each edge's Wigner matrix (the spherical harmonics of the edge direction). Returns (B, M, n, hidden).
+        """
+        B, M, k, _ = s_src.shape
+        n0 = self.lmax + 1
+        length = vec.norm(dim=-1)
+        valid = length > 1e-9
+        safe_vec = torch.where(valid.unsqueeze(-1), vec, torch.ones_like(vec))
+        h = s_src if s_dst is None else torch.cat([s_src, s_dst.unsqueeze(2).expand(-1, -1, k, -1)], dim=-1)
+        h = h * self.radial(length)
+        linear0 = self.so2.linear0  # its l = 0 input columns: the l >= 1 rows of the m = 0 block are zero here
+        h0 = nn.functional.linear(h, linear0.weight[:, :h.shape[-1]], linear0.bias).unflatten(-1, (n0, self.hidden))
+        logits, gates = self.scalars(h0.flatten(-2)).split([self.heads, self.lmax * self.hidden], dim=-1)
+        logits = logits.masked_fill(~valid.unsqueeze(-1), -1e9)
+        attn = torch.softmax(logits, dim=2) * valid.unsqueeze(-1)
+        gate = torch.sigmoid(torch.cat([h0[..., :1, :], gates.unflatten(-1, (self.lmax, self.hidden))], dim=-2))
+        h0 = h0 * (gate.unflatten(-1, (self.heads, -1)) * attn[..., None, :, None]).flatten(-2)  # (B, M, k, n0, hidden)
+        m0_columns = [l * l + l for l in range(n0)]  # l-major index of (l, m = 0)
+        Y = wigner_matrix(edge_frame_rotation(safe_vec), self.lmax, columns=m0_columns)  # (B, M, k, n, n0)
+        n = Y.shape[-2]
+        return Y.permute(0, 1, 3, 2, 4).reshape(B, M, n, k * n0) @ h0.reshape(B, M, k * n0, self.hidden)
+
 
 class GraphAttentionLevel(nn.Module):
     """One level: sample destinations, attend from their k nearest sources, residual FFN."""
 
     def __init__(self, lmax: int, c_in: int, c_out: int, num_points: int | None, k: int, heads: int,
-                 radial_basis: int, cutoff: float):
+                 radial_basis: int, cutoff: float, scalar_input: bool = False):
         super().__init__()
         self.num_points, self.k = num_points, k  # num_points None: pool everything into one node at the origin
+        self.scalar_input = scalar_input  # inputs carry only l = 0 features: EdgeAttention.forward_scalar
         self.norm = EquivariantLayerNorm(lmax, c_in)
         pooled = num_points is None
         # Messages are 16x more numerous than nodes: keep them at half width, widen per node afterwards.
@@ -176,20 +225,28 @@ class GraphAttentionLevel(nn.Module):
         self.skip = None if pooled else DegreeLinear(lmax, c_in, c_out, bias=False)
         self.ffn = EquivariantFFN(lmax, c_out, 2 * c_out)
 
-    def forward(self, x: torch.Tensor, pos: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """x (B, N, n, C_in), pos (B, N, 3) -> x (B, M, n, C_out), pos (B, M, 3)."""
+    def forward(self, x: torch.Tensor, pos: torch.Tensor,
+                graph: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """x (B, N, n, C_in), pos (B, N, 3) -> x (B, M, n, C_out), pos (B, M, 3).
+
+        ``graph``: this level's :func:`sample_and_group` of pos when already known, else computed here.
+        """
         xn = self.norm(x)
         if self.num_points is None:
             dst_pos = pos.new_zeros(pos.shape[0], 1, 3)
             nbr = torch.arange(pos.shape[1], device=pos.device).expand(pos.shape[0], 1, -1)
             x_dst = None
         else:
-            sel = farthest_point_sampling(pos, self.num_points)
+            sel, nbr = sample_and_group(pos, self.num_points, self.k) if graph is None else graph
             dst_pos = gather_points(pos, sel)
-            nbr = knn(dst_pos, pos, self.k, exclude_self=sel)
             x_dst = gather_points(xn, sel)
         vec = gather_points(pos, nbr) - dst_pos.unsqueeze(2)
-        h = self.out(self.attn(gather_points(xn, nbr), x_dst, vec))
+        if self.scalar_input:
+            s = xn[..., 0, :]
+            h = self.attn.forward_scalar(gather_points(s, nbr), None if x_dst is None else x_dst[..., 0, :], vec)
+        else:
+            h = self.attn(gather_points(xn, nbr), x_dst, vec)
+        h = self.out(h)
         if self.skip is not None:
             h = h + self.skip(gather_points(x, sel))
         return self.ffn(h), dst_pos
@@ -210,12 +267,23 @@ class PointCloudEncoder(nn.Module):
         self.no_colour = nn.Parameter(torch.randn(channels[0]))
         c_in = [channels[0], *channels[:-1]]
         self.levels = nn.ModuleList(
-            GraphAttentionLevel(lmax, ci, co, m, k, heads, radial_basis, cutoff) for ci, co, m in zip(c_in, channels, points)
+            GraphAttentionLevel(lmax, ci, co, m, k, heads, radial_basis, cutoff, scalar_input=i == 0)
+            for i, (ci, co, m) in enumerate(zip(c_in, channels, points))
         )
         self.pool = GraphAttentionLevel(lmax, channels[-1], out_channels, None, k, heads, radial_basis, 4 * cutoff)
 
-    def forward(self, cloud: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
-        """cloud (B, N, 3 or 6): xyz (+ rgb), center (B, 3): the gripper -> (B, (lmax+1)^2, out_channels)."""
+    def graph_size(self, num_points: int) -> int:
+        """Columns of :func:`first_level_graph` for clouds of num_points points."""
+        first = self.levels[0]
+        m = min(first.num_points, num_points)
+        return m * (1 + min(first.k, num_points - 1))
+
+    def forward(self, cloud: torch.Tensor, center: torch.Tensor, graph: torch.Tensor | None = None) -> torch.Tensor:
+        """cloud (B, N, 3 or 6): xyz (+ rgb), center (B, 3): the gripper -> (B, (lmax+1)^2, out_channels).
+
+        ``graph`` (B, graph_size(N)): the first level's :func:`first_level_graph` of the centred positions, when
+        the data has it (DemoDataset); computed here otherwise.
+        """
         if cloud.shape[-1] not in (3, 6):
             raise ValueError(f"point cloud must have 3 (xyz) or 6 (xyz+rgb) columns, got shape {tuple(cloud.shape)}")
         pos = cloud[..., :3] - center.unsqueeze(1)
@@ -223,7 +291,12 @@ class PointCloudEncoder(nn.Module):
         scalar = self.colour(cloud[..., 3:]) if cloud.shape[-1] == 6 else self.no_colour.expand(B, N, -1)
         x = pos.new_zeros(B, N, num_coefficients(self.lmax), scalar.shape[-1])
         x[..., 0, :] = scalar
-        for level in self.levels:
-            x, pos = level(x, pos)
+        if graph is not None:
+            if graph.shape != (B, self.graph_size(N)):
+                raise ValueError(f"point_graph must be (B, {self.graph_size(N)}) for {N}-point clouds, got "
+                                 f"{tuple(graph.shape)}")
+            graph = unpack_graph(graph, min(self.levels[0].num_points, N))
+        for i, level in enumerate(self.levels):
+            x, pos = level(x, pos, graph if i == 0 else None)
         x, _ = self.pool(x, pos)
         return x[:, 0]
