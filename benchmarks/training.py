@@ -1,44 +1,124 @@
-"""Training throughput (samples/s) for both presets on this machine, measured side by side.
+"""Training throughput (samples/s, forward + backward + AdamW step) per preset, and a side-by-side comparison
+with another checkout of this project (e.g. a git worktree of an older commit) on the same batch and weights.
 
-    .venv/bin/python benchmarks/training.py [--steps 3]
+    .venv/bin/python benchmarks/training.py [--steps 3] [--presets cpu paper] [--baseline /tmp/oldmain]
+
+This checkout runs with the first encoder level's graph precomputed, as DemoDataset supplies it ("point_graph");
+the baseline runs its own code in a subprocess (PYTHONPATH=BASELINE) on the same batch and weights, and the
+loss and every gradient of one step are compared (same noise; wrist images at the 76-px training crop). The two
+run one after the other: run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
-from e3flow import E3FlowConfig, E3FlowPolicy
+#: cpu at the default job's batch, paper at the largest batch that trains in seconds per step here
+BATCHES = {"cpu": 16, "paper": 2}
 
 
-def batch(B: int) -> dict:
-    return {"point_cloud": torch.cat([torch.randn(B, 2, 1024, 3) * 0.2, torch.rand(B, 2, 1024, 3)], -1),
-            "robot0_eye_in_hand_image": torch.rand(B, 2, 3, 84, 84), "robot0_eef_pos": torch.randn(B, 2, 3) * 0.1,
-            "robot0_eef_quat": torch.nn.functional.normalize(torch.randn(B, 2, 4), dim=-1),
-            "robot0_gripper_qpos": torch.rand(B, 2, 2) * 0.035,
-            "action": torch.cat([torch.randn(B, 16, 3) * 0.1, torch.randn(B, 16, 6), torch.rand(B, 16, 1)], -1)}
+def batch(B: int, seed: int = 0) -> dict:
+    """A training batch like DemoDataset's (augmented: 76-px wrist crops), with its noise drawn."""
+    g = torch.Generator().manual_seed(seed)
+    return {"point_cloud": torch.cat([torch.randn(B, 2, 1024, 3, generator=g) * 0.2,
+                                      torch.rand(B, 2, 1024, 3, generator=g)], -1),
+            "robot0_eye_in_hand_image": torch.rand(B, 2, 3, 76, 76, generator=g),
+            "robot0_eef_pos": torch.randn(B, 2, 3, generator=g) * 0.1,
+            "robot0_eef_quat": torch.nn.functional.normalize(torch.randn(B, 2, 4, generator=g), dim=-1),
+            "robot0_gripper_qpos": torch.rand(B, 2, 2, generator=g) * 0.035,
+            "action": torch.cat([torch.randn(B, 16, 3, generator=g) * 0.1, torch.randn(B, 16, 6, generator=g),
+                                 torch.rand(B, 16, 1, generator=g)], -1),
+            "noise": torch.randn(B, 16, 10, generator=g), "noise_times": torch.rand(B, 3, generator=g)}
+
+
+def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: str | None) -> dict:
+    """One process's figures (and, with grads_out, its loss and gradients on the batch with the weights state_in)."""
+    from e3flow import E3FlowConfig, E3FlowPolicy
+
+    torch.manual_seed(0)
+    policy = E3FlowPolicy(E3FlowConfig.preset(preset)).train()
+    if state_in:
+        policy.load_state_dict(torch.load(state_in))
+    data = batch(B)
+    with_graph = _supports_graph(policy)
+    if with_graph:  # the dataset computes it once per frame at loading, not in the step
+        data["point_graph"] = _graph(policy, data)
+    loss, _ = policy(data)
+    grads = torch.autograd.grad(loss, [p for p in policy.parameters()], allow_unused=True)
+    if grads_out:
+        torch.save({"loss": loss.detach(), "grads": [None if g is None else g.detach() for g in grads]}, grads_out)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    for i in range(steps + 1):
+        if i == 1:
+            t0 = time.perf_counter()
+        loss, _ = policy(data)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    dt = (time.perf_counter() - t0) / steps
+    return {"preset": preset, "batch": B, "s_per_step": dt, "samples_per_s": B / dt, "graph": with_graph}
+
+
+def _supports_graph(policy) -> bool:
+    return hasattr(policy.network.points, "graph_size")
+
+
+def _graph(policy, data) -> torch.Tensor:
+    """The dataset's per-frame graph (DemoDataset point_graph) of every cloud of the batch."""
+    from e3flow.model.point_encoder import first_level_graph
+
+    cfg = policy.network.cfg
+    pos = data["point_cloud"][..., :3] - data["robot0_eef_pos"][:, -1:, None]
+    return first_level_graph(pos.flatten(0, 1), cfg.encoder_points[0], cfg.knn_k).unflatten(0, pos.shape[:2])
+
+
+def compare(preset: str, B: int, steps: int, baseline: Path) -> None:
+    from e3flow import E3FlowConfig, E3FlowPolicy
+
+    with tempfile.TemporaryDirectory() as tmp:
+        state, new_g, old_g = (str(Path(tmp) / n) for n in ("state.pt", "new.pt", "old.pt"))
+        torch.manual_seed(0)
+        torch.save(E3FlowPolicy(E3FlowConfig.preset(preset)).state_dict(), state)
+        new = measure(preset, B, steps, state, new_g)
+        env = {**os.environ, "PYTHONPATH": str(baseline)}
+        code = (f"import sys, json; sys.path.insert(0, {str(Path(__file__).parent)!r}); import training; "
+                f"print(json.dumps(training.measure({preset!r}, {B}, {steps}, {state!r}, {old_g!r})))")
+        out = subprocess.run([sys.executable, "-c", code], env=env, cwd=str(baseline), check=True,
+                             capture_output=True, text=True).stdout
+        old = json.loads(out.strip().splitlines()[-1])
+        a, b = torch.load(new_g), torch.load(old_g)
+        zero = lambda g, ref: torch.zeros_like(ref) if g is None else g
+        pairs = [(zero(x, y if x is None else x), zero(y, x if y is None else y)) for x, y in zip(a["grads"], b["grads"])
+                 if x is not None or y is not None]
+        grad_err = max(((x - y).abs().max() / y.abs().max().clamp(min=1e-12)).item() for x, y in pairs)
+        print(f"{preset:6} batch {B}: this checkout {new['s_per_step']:.3f} s/step = {new['samples_per_s']:.1f} "
+              f"samples/s | baseline {old['s_per_step']:.3f} s/step = {old['samples_per_s']:.1f} samples/s | "
+              f"speed-up x{old['s_per_step'] / new['s_per_step']:.2f} | loss {a['loss'].item():.6f} vs "
+              f"{b['loss'].item():.6f}, largest relative gradient difference {grad_err:.1e}", flush=True)
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=3)
+    p.add_argument("--presets", nargs="+", default=list(BATCHES), choices=list(BATCHES))
+    p.add_argument("--baseline", type=Path, help="another checkout of this project to compare with")
     args = p.parse_args()
-    print(f"CPU, {torch.get_num_threads()} threads; forward + backward + AdamW step")
-    for preset, B in (("cpu", 8), ("paper", 2)):
-        policy = E3FlowPolicy(E3FlowConfig.preset(preset)).train()
-        opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-        data = batch(B)
-        for i in range(args.steps + 1):
-            if i == 1:
-                t0 = time.perf_counter()
-            loss, _ = policy(data)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-        dt = (time.perf_counter() - t0) / args.steps
-        print(f"{preset:6} batch {B}: {dt:.2f} s per step, {B / dt:.1f} samples/s")
+    print(f"CPU, {torch.get_num_threads()} threads; forward + backward + AdamW step, mean of {args.steps} steps")
+    for preset in args.presets:
+        if args.baseline:
+            compare(preset, BATCHES[preset], args.steps, args.baseline.resolve())
+        else:
+            r = measure(preset, BATCHES[preset], args.steps, None, None)
+            print(f"{preset:6} batch {r['batch']}: {r['s_per_step']:.3f} s/step, {r['samples_per_s']:.1f} samples/s")
 
 
 if __name__ == "__main__":
