@@ -61,7 +61,7 @@ class PiperTwinEnv(BaseEnv):
             raise ValueError("the PIPER twin runs one environment per process (num_envs = 1)")
         self.tilt_deg, self.action_mode = float(tilt_deg), action_mode
         self.base_pose = tilt_pose(self.tilt_deg)
-        kwargs.setdefault("obs_mode", "rgb+depth")
+        kwargs.setdefault("obs_mode", "rgb+depth+segmentation")  # segmentation: the robot's pixels leave the cloud
         kwargs.setdefault("sim_backend", "cpu")
         kwargs.setdefault("render_backend", "cpu" if not torch.cuda.is_available() else "gpu")
         kwargs["control_mode"] = "pd_joint_pos"
@@ -200,8 +200,20 @@ class PiperTwinEnv(BaseEnv):
             K=params["intrinsic_cv"][0].cpu().numpy(), cam_to_world=np.linalg.inv(world_to_cam),
             hand_rgb=sensors["hand_camera"]["rgb"][0].cpu().numpy(), tcp_pose=self.tcp_matrix(),
             gripper_qpos=self.agent.robot.get_qpos()[0, 6:8].cpu().numpy(),
+            drop=self.robot_pixels(head), table_pose=self.base_pose.to_transformation_matrix(),
         )
         return {k: torch.from_numpy(v)[None] for k, v in obs.items()}
+
+    def robot_seg_ids(self) -> np.ndarray:
+        """The camera segmentation ids (SAPIEN per-scene ids) of the robot's links."""
+        return np.array([link._objs[0].entity.per_scene_id for link in self.agent.robot.links])
+
+    def robot_pixels(self, camera_obs: dict) -> np.ndarray | None:
+        """(H, W) bool: a camera's pixels that see the robot, from its segmentation (None without one: an
+        ``obs_mode`` without segmentation keeps the robot in the cloud)."""
+        if "segmentation" not in camera_obs:
+            return None
+        return np.isin(camera_obs["segmentation"][0, ..., 0].cpu().numpy(), self.robot_seg_ids())
 
     def compute_sparse_reward(self, obs, action, info):
         return info["success"].float()

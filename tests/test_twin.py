@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import envs  # noqa: F401
-from envs.observation import build_point_cloud, depth_to_points, hand_image
+from envs.observation import N_TABLE, TABLE_BAND, build_point_cloud, depth_to_points, hand_image
 from robots.piper.smoothing import JointLimits
 
 
@@ -25,7 +25,8 @@ def test_make_without_arguments_gives_the_policy_observation(env):
                       "robot0_eef_pos": ((1, 3), torch.float32), "robot0_eef_quat": ((1, 4), torch.float32),
                       "robot0_gripper_qpos": ((1, 2), torch.float32)}
     cloud = obs["point_cloud"][0].numpy()
-    assert cloud[:, :3].min(0)[2] >= 0.004 - 1e-6  # cropped above the table top
+    assert cloud[:-N_TABLE, 2].min() >= 0.004 - 1e-6  # the scene: cropped above the table top
+    assert np.abs(cloud[-N_TABLE:, 2]).max() <= TABLE_BAND + 1e-6  # ... and a few points of the table's plane
     assert 0.0 <= cloud[:, 3:].min() and cloud[:, 3:].max() <= 1.0
     blue = (cloud[:, 5] > cloud[:, 3] + 0.2) & (cloud[:, 5] > cloud[:, 4] + 0.1)
     red = (cloud[:, 3] > cloud[:, 4] + 0.3) & (cloud[:, 3] > cloud[:, 5] + 0.3)
@@ -124,6 +125,46 @@ def test_non_finite_and_degenerate_pose_actions_are_errors_naming_the_step(env):
             env.step(bad.astype(np.float32))
 
 
+def cloud_sources(u, obs):
+    """Per cloud point, the segmentation id of the head pixel it came from; and those ids by name."""
+    from scipy.spatial import cKDTree
+
+    head = u._get_obs_sensor_data()["head_camera"]
+    params = u.get_sensor_params()["head_camera"]
+    w2c = np.eye(4)
+    w2c[:3] = params["extrinsic_cv"][0].numpy()
+    c2w = np.linalg.inv(w2c)
+    pts = depth_to_points(head["depth"][0, ..., 0].numpy(), params["intrinsic_cv"][0].numpy()) @ c2w[:3, :3].T + c2w[:3, 3]
+    seg = head["segmentation"][0, ..., 0].numpy().reshape(-1)
+    ok = np.isfinite(pts).all(1)
+    d, i = cKDTree(pts[ok]).query(obs["point_cloud"][0, :, :3].numpy())
+    assert d.max() < 1e-5  # every cloud point is a head pixel's
+    ids = {"robot": u.robot_seg_ids(), "blocks": [b._objs[0].per_scene_id for b in u.blocks],
+           "table": [u.table._objs[0].per_scene_id]}
+    return seg[ok][i], {k: np.asarray(v) for k, v in ids.items()}, seg
+
+
+@pytest.mark.parametrize("tilt", [0.0, 15.0])
+def test_the_cloud_leaves_the_robot_out_and_keeps_a_patch_of_the_table_plane(tilt):
+    """Robot pixels (the head camera's segmentation) never reach the cloud; N_TABLE points lie on the table's
+    plane, tilted with it; every block pixel in view is in the cloud. Tilted 15 deg, the world-frame crop used to
+    lose the whole scene below z = 4 mm (all 1024 points were the robot's)."""
+    e = gym.make("StackBlocks-v1", tilt_deg=tilt)
+    try:
+        obs, _ = e.reset(seed=100)
+        u = e.unwrapped
+        src, ids, seg = cloud_sources(u, obs)
+        assert not np.isin(src, ids["robot"]).any() and np.isin(seg, ids["robot"]).sum() > 500  # in view, left out
+        assert np.isin(src, ids["table"]).sum() == N_TABLE and np.isin(src[-N_TABLE:], ids["table"]).all()
+        on_table = np.isin(seg, ids["blocks"]).sum()
+        assert on_table > 50 and len(np.unique(obs["point_cloud"][0].numpy()[np.isin(src, ids["blocks"])], axis=0)) == on_table
+        T = u.base_pose.to_transformation_matrix()
+        z = ((obs["point_cloud"][0, :, :3].numpy() - T[:3, 3]) @ T[:3, :3])[:, 2]  # height above the tilted table
+        assert np.abs(z[-N_TABLE:]).max() <= TABLE_BAND and z[:-N_TABLE].min() >= 0.004 - 1e-6
+    finally:
+        e.close()
+
+
 def test_tilt_rotates_table_robot_and_objects():
     tilted = gym.make("StackBlocks-v1", tilt_deg=10.0)
     try:
@@ -153,3 +194,30 @@ def test_observation_function_geometry():
     with pytest.raises(ValueError, match="empty"):
         build_point_cloud(rgb, depth, K, cam_to_world, workspace=(np.array([5, 5, 5.0]), np.array([6, 6, 6.0])))
     assert hand_image(np.zeros((120, 160, 3), np.uint8)).shape == (84, 84, 3)
+    drop = np.zeros((48, 64), bool)
+    drop[:, :32] = True  # the left half of the image: gone
+    cloud = build_point_cloud(rgb, depth, K, cam_to_world, workspace=(np.array([-1, -1, 0.0]), np.array([1, 1, 1.0])),
+                              n=64, drop=drop)
+    assert cloud[:, 0].min() >= 0.1 - 1e-6  # x = 0.1 + u-offset: only the right half's points
+    with pytest.raises(ValueError, match="drop mask"):
+        build_point_cloud(rgb, depth, K, cam_to_world, drop=drop[:10])
+
+
+def test_cloud_turns_with_the_table_and_keeps_its_share_of_table_points():
+    """A camera over a table (a plane 0.6 m below) with a box on it: the cloud has N_TABLE table points, and turning
+    camera and table together by any rotation turns the cloud with them, point for point: the crop and the table
+    band are taken in the table's frame (FPS depends on distances only)."""
+    K = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    depth = np.full((48, 64), 600, np.uint16)
+    depth[16:32, 24:40] = 560  # a box 4 cm high
+    rgb = np.zeros((48, 64, 3), np.uint8)
+    cam = np.array([[1, 0, 0, 0.3], [0, -1, 0, 0], [0, 0, -1, 0.6], [0, 0, 0, 1]], float)  # looking down at z = 0
+    base = build_point_cloud(rgb, depth, K, cam, n=256)
+    assert np.abs(base[-N_TABLE:, 2]).max() < 1e-6 and np.allclose(base[:-N_TABLE, 2], 0.04, atol=1e-6)
+    from contract.rotations import rot_x, rot_y
+
+    R = np.eye(4)
+    R[:3, :3] = rot_y(0.26) @ rot_x(-0.4)
+    R[:3, 3] = [0.05, -0.02, 0.1]
+    turned = build_point_cloud(rgb, depth, K, R @ cam, n=256, table_pose=R)
+    np.testing.assert_allclose(turned[:, :3], base[:, :3] @ R[:3, :3].T + R[:3, 3], atol=1e-5)
