@@ -9,9 +9,10 @@ the previous pose's solution and from the ready pose. Solutions stay inside the 
 rejected when consecutive waypoints jump further than ``max_step`` (a branch flip).
 
 Imperfect poses (the twin and the real arm follow the same rule, :meth:`PiperIK.solve_nearest`): a pose the exact
-solve misses is *projected* onto the nearest pose the solver reaches (its damped-least-squares result, the closest
-miss over its seeds) when that is within ``PROJECT_POS`` / ``PROJECT_ROT`` of the commanded pose and no further
-than ``max_step`` from the previous waypoint, else the arm *holds* the previous waypoint.
+solve misses is *projected* onto the nearest reachable pose (the solver's closest miss over its seeds, refined by a
+few Levenberg-Marquardt steps in the bound's metric) when that is within ``PROJECT_POS`` / ``PROJECT_ROT`` of the
+commanded pose and no further than ``max_step`` from the previous waypoint, else the arm *holds* the previous
+waypoint.
 
     result = ik.solve_nearest(actions, q_seed)
     result.status                               # per pose "exact" | "projected" | "held"; result.q always usable
@@ -122,7 +123,8 @@ class PiperIK:
 
         Pose by pose along the chunk, from the previous waypoint (q_seed for the first): the exact solution when
         the solver converges with a step of at most ``max_step``; else the solver's closest miss (seeded from the
-        previous waypoint, the ready pose and ``extra_seeds``; clamped to the joint limits) when its FK is within
+        previous waypoint, the ready pose and ``extra_seeds``; clamped to the joint limits; refined by
+        :meth:`_refine` towards the nearest reachable pose when it is within twice the bound) when its FK is within
         ``max_pos`` (m) and ``max_rot`` (rad) of the pose and its step is at most ``max_step`` ("projected");
         else the previous waypoint again ("held": the arm stays where it was and the next pose starts from
         there). ``status`` names which; ``pos_err`` / ``rot_err`` are the executed joints' misses (a held pose's
