@@ -34,6 +34,7 @@ import torch
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from contract.actions import action_to_matrix
 from e3flow.config import METHODS, E3FlowConfig
 from e3flow import distributed
 from e3flow.dataset import DemoDataset
@@ -53,8 +54,10 @@ CHOICES = {"preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES,
 #: optimizer state stay fp32 in either, so the checkpoint is the same and a run moved between a bf16 GPU and an fp32
 #: machine goes on training the same model (only the exact step-for-step replay of a resume needs the same device
 #: and precision, as it needs the same hardware).
-RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes", "device",
-             "precision", "num_workers", "in_memory")
+#: ``max_steps`` and ``max_minutes`` are the schedule's length too (lr_factor): a resume that changes them bends the
+#: rest of the schedule (the steps taken keep theirs).
+RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes", "valid_every",
+             "valid_windows", "device", "precision", "num_workers", "in_memory")
 
 
 @dataclass
@@ -76,7 +79,8 @@ class TrainConfig(DictConfig):
     n_demos: int | None = None
     """A seeded subset of the training demos (None: all)."""
     epochs: int = 100
-    """Passes over the training demos (also the length of the cosine schedule)."""
+    """Passes over the training demos (the length of the cosine schedule when neither max_steps nor max_minutes
+    is set)."""
     batch_size: int = 64
     """Samples per optimizer step: the global batch, split evenly over torchrun's processes."""
     lr: float = 1e-4
@@ -86,9 +90,12 @@ class TrainConfig(DictConfig):
     weight_decay: float = 1e-6
     """AdamW weight decay."""
     warmup_steps: int = 500
-    """Optimizer steps of linear learning-rate warm-up."""
-    ema_decay: float = 0.95
-    """Per-step EMA decay of the weights that are saved and evaluated (the paper's value)."""
+    """Optimizer steps of linear learning-rate warm-up (then cosine to 0 over the run's budget, lr_factor)."""
+    ema_decay: float = 0.9999
+    """Largest per-step EMA decay of the weights that are saved and evaluated (the ceiling of the power-law
+    warm-up, Diffusion Policy's max_value; ema_decay_at)."""
+    ema_power: float = 2 / 3
+    """Power of the EMA warm-up: decay = 1 - (1 + step)^-ema_power, clipped to [0, ema_decay]."""
     grad_clip: float = 1.0
     """Largest gradient norm (clipped above it)."""
     seed: int = 0
@@ -99,6 +106,10 @@ class TrainConfig(DictConfig):
     """Epochs between evaluations in the twin (0: never); the best success rate is kept in checkpoints/best."""
     eval_episodes: int = 10
     """Twin episodes per evaluation during training."""
+    valid_every: int = 1
+    """Epochs between open-loop validation errors on the held-out demos (and at the end; 0: never)."""
+    valid_windows: int = 32
+    """Windows of the held-out demos (a fixed, evenly spaced subset; fixed noise) of the open-loop validation."""
     augment: bool = True
     """Rotation augmentation about the gripper and a random crop of the wrist image."""
     max_steps: int | None = None
@@ -120,7 +131,8 @@ class TrainConfig(DictConfig):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"TrainConfig.{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         bounds = {"epochs": 1, "batch_size": 1, "checkpoint_every": 1, "eval_episodes": 1, "n_demos": 1,
-                  "max_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0}  # None: not set
+                  "max_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0, "valid_every": 0,
+                  "valid_windows": 1}  # None: not set
         for name, low in bounds.items():
             if getattr(self, name) is not None and getattr(self, name) < low:
                 raise ValueError(f"TrainConfig.{name} must be >= {low}, got {getattr(self, name)!r}")
@@ -134,6 +146,8 @@ class TrainConfig(DictConfig):
             raise ValueError("TrainConfig.precision 'bf16' runs on CUDA only, and TrainConfig.device is 'cpu'")
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay!r}")
+        if not self.ema_power > 0:
+            raise ValueError(f"TrainConfig.ema_power must be > 0, got {self.ema_power!r}")
 
     @classmethod
     def from_json(cls, path: Path) -> "TrainConfig":
@@ -144,19 +158,29 @@ class TrainConfig(DictConfig):
             raise ValueError(f"{path}: {e}") from e
 
 
-class EMA:
-    """Exponential moving average of parameters and buffers."""
+def ema_decay_at(step: int, power: float = 2 / 3, max_decay: float = 0.9999, min_decay: float = 0.0,
+                 inv_gamma: float = 1.0) -> float:
+    """Diffusion Policy's EMA warm-up (EMAModel.get_decay): the decay of the update after optimizer step ``step``
+    (1, 2, ...), 1 - (1 + (step - 1) / inv_gamma)^-power clipped to [min_decay, max_decay]. The first update copies
+    the weights (decay 0); with power 2/3 the average spans ~5 steps at step 10, ~50 at 1,000 and ~460 at 10,000
+    (1 / (1 - decay)), so a short run's EMA follows its weights and a long one's averages ever more steps; a fixed
+    0.95 is a ~20-step average from the start to the end."""
+    value = 1 - (1 + max(0, step - 1) / inv_gamma) ** -power
+    return max(min_decay, min(value, max_decay))
 
-    def __init__(self, model: torch.nn.Module, decay: float):
-        self.decay = decay
+
+class EMA:
+    """Exponential moving average of parameters and buffers; ``update(model, decay)`` once per optimizer step."""
+
+    def __init__(self, model: torch.nn.Module):
         self.model = copy.deepcopy(model).eval()
         for p in self.model.parameters():
             p.requires_grad_(False)
 
     @torch.no_grad()
-    def update(self, model: torch.nn.Module) -> None:
+    def update(self, model: torch.nn.Module, decay: float) -> None:
         for e, p in zip(self.model.parameters(), model.parameters()):
-            e.lerp_(p, 1 - self.decay)
+            e.lerp_(p, 1 - decay)
         for e, b in zip(self.model.buffers(), model.buffers()):
             e.copy_(b)
 
@@ -171,14 +195,45 @@ def checkpoint_folder(run: str | Path) -> Path:
     return folder
 
 
-def cosine_with_warmup(optimizer, warmup: int, total: int):
-    def factor(step):
-        if step < warmup:
-            return (step + 1) / warmup
-        progress = (step - warmup) / max(1, total - warmup)
-        return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+def lr_factor(step: int, warmup: int, total_steps: int | None = None, time_fraction: float | None = None) -> float:
+    """The learning rate of optimizer step ``step`` (0, 1, ...) over the peak: linear warm-up over ``warmup`` steps,
+    then a cosine to 0 at the end of the run's budget.
 
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    - ``total_steps`` (max_steps, else epochs x steps per epoch): the cosine spans steps warmup .. total_steps, so
+      the last step's rate is ~0;
+    - ``time_fraction`` (a max_minutes budget alone): the fraction of the budget trained before this step, elapsed
+      training time / (60 max_minutes), across resumes (Trainer.train_seconds, kept in training_state.pt); the rate
+      is warm-up(step) x 0.5 (1 + cos(pi fraction)), so it reaches ~0 when the time runs out however fast the steps
+      are."""
+    warm = min(1.0, (step + 1) / warmup) if warmup else 1.0
+    if time_fraction is not None:
+        return warm * 0.5 * (1 + math.cos(math.pi * min(1.0, max(0.0, time_fraction))))
+    if step < warmup:
+        return warm
+    progress = (step - warmup) / max(1, total_steps - warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+@torch.no_grad()
+def validation_errors(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor) -> dict:
+    """Open-loop errors of the policy's sampled chunks on a fixed batch of windows (obs + "action"), with fixed
+    initial noise (B, horizon, 10): over the executed n_action_steps, the mean position error (mm), rotation error
+    (deg, the geodesic angle between the Gram-Schmidt frames of contract.actions.action_to_matrix) and gripper
+    error (finger opening, mm). The caller's random stream is left as it was (DDPM's step noise is seeded)."""
+    device = next(policy.parameters()).device
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(0)
+        was_training = policy.training
+        policy.eval()
+        pred = policy.predict_action({k: v for k, v in batch.items() if k != "action"}, noise=noise)["action"]
+        policy.train(was_training)
+    start = policy.config.n_obs_steps - 1
+    target = batch["action"][:, start: start + pred.shape[1]].to(pred)
+    R_pred, R_true = action_to_matrix(pred.cpu())[..., :3, :3], action_to_matrix(target.cpu())[..., :3, :3]
+    cos = ((R_pred.transpose(-1, -2) @ R_true).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return {"valid_pos_mm": 1e3 * float((pred[..., :3] - target[..., :3]).norm(dim=-1).mean()),
+            "valid_rot_deg": float(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).mean()),
+            "valid_gripper_mm": 1e3 * float((pred[..., 9] - target[..., 9]).abs().mean())}
 
 
 def _rng_state() -> dict:
@@ -211,14 +266,21 @@ class Trainer:
     RESUMABLE); ``new_run=True`` moves an existing run aside (to OUT.old-1, OUT.old-2, ...) and starts afresh.
     Nothing is written before the settings and the data have been checked.
 
-    ``evaluate(policy) -> {"success_rate": ...}`` runs every ``cfg.eval_every`` epochs on the EMA policy (the
-    application passes the twin's runner); the best success rate is kept in checkpoints/best."""
+    ``evaluate(policy) -> {"success_rate": ...}`` runs every ``cfg.eval_every`` epochs and at the end of the run, on
+    the EMA policy, before the checkpoint is written (the application passes the twin's runner on its validation
+    seeds); the checkpoint with the best success rate so far is kept in checkpoints/best (a tie: the later one).
 
-    def __init__(self, cfg: TrainConfig, new_run: bool = False, evaluate: Callable[[E3FlowPolicy], dict] | None = None):
+    The open-loop validation errors (:func:`validation_errors`) of the EMA policy on the held-out demos (the file's
+    ``mask/valid``) are logged every ``cfg.valid_every`` epochs and at the end; a file without held-out demos logs
+    none. ``clock`` (seconds, monotonic) times the max_minutes budget and its schedule (tests pass a fake one)."""
+
+    def __init__(self, cfg: TrainConfig, new_run: bool = False, evaluate: Callable[[E3FlowPolicy], dict] | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         if cfg.eval_every and evaluate is None:
             raise ValueError(f"TrainConfig.eval_every = {cfg.eval_every} needs an evaluate callback (Trainer(evaluate=...))")
         self.cfg = cfg
         self.evaluate = evaluate
+        self.clock = clock
         self.out = Path(cfg.out)
         self.ranks = distributed.ranks_from_env()
         if cfg.batch_size % self.ranks.world:
@@ -249,11 +311,10 @@ class Trainer:
         self.sampler = torch.utils.data.DistributedSampler(self.train_set, num_replicas=self.ranks.world,
                                                            rank=self.ranks.rank, shuffle=True, seed=cfg.seed)
         self.steps_per_epoch = math.ceil(len(self.train_set) / cfg.batch_size)
-        total = cfg.epochs * self.steps_per_epoch
         self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, betas=cfg.betas,
                                            weight_decay=cfg.weight_decay)
-        self.scheduler = cosine_with_warmup(self.optimizer, cfg.warmup_steps, total)
-        self.ema = EMA(self.policy, cfg.ema_decay) if self.ranks.is_main else None
+        self.ema = EMA(self.policy) if self.ranks.is_main else None
+        self.valid_batch = self._valid_batch() if self.ranks.is_main and cfg.valid_every else None
         self.step, self.epoch, self.best = 0, 0, -1.0
         self.epoch_step = 0  # batches done in the current epoch: a run stopped inside an epoch resumes there
         self.train_seconds = 0.0  # wall time spent training, over every call (the max_minutes budget)
@@ -296,7 +357,6 @@ class Trainer:
         if self.ema is not None:
             self.ema.model.load_state_dict(state["ema"])
         self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
         self.step, self.epoch, self.best = int(state["step"]), int(state["epoch"]), float(state["best"])
         self.epoch_step = int(state.get("epoch_step", 0))
         self.train_seconds = float(state.get("train_seconds", 0.0))
@@ -309,7 +369,7 @@ class Trainer:
         self.ema.model.save_pretrained(folder)
         if name == "last":
             state = {"model": self.policy.state_dict(), "ema": self.ema.model.state_dict(),
-                     "optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(),
+                     "optimizer": self.optimizer.state_dict(),
                      "step": self.step, "epoch": self.epoch, "epoch_step": self.epoch_step, "best": self.best,
                      "rng": _rng_state(), "train_seconds": self.train_seconds}
             atomic_write(folder / "training_state.pt", lambda f: torch.save(state, f))
@@ -328,6 +388,37 @@ class Trainer:
         if getattr(self, "_tensorboard", None) is None:
             self._tensorboard = SummaryWriter(str(self.out / "tensorboard"), purge_step=self.step or None)
         return self._tensorboard
+
+    def _valid_batch(self) -> tuple[dict, torch.Tensor] | None:
+        """``valid_windows`` evenly spaced windows of the held-out demos, one batch, and their fixed initial noise."""
+        cfg = self.cfg
+        held_out = DemoDataset(cfg.data, split="valid", augment=False, in_memory=cfg.in_memory)
+        if not len(held_out):
+            print(f"{cfg.data}: no held-out demos (mask/valid): no open-loop validation errors")
+            return None
+        pick = np.unique(np.linspace(0, len(held_out) - 1, min(cfg.valid_windows, len(held_out))).round().astype(int))
+        samples = [held_out[int(i)] for i in pick]
+        batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+        noise = torch.randn(len(pick), *batch["action"].shape[1:], generator=torch.Generator().manual_seed(cfg.seed))
+        return batch, noise
+
+    def lr_at(self, step: int, train_seconds: float) -> float:
+        """The learning rate of optimizer step ``step`` taken after ``train_seconds`` of training (lr_factor): over
+        max_steps when set, else over the max_minutes budget's time fraction, else over all epochs."""
+        cfg = self.cfg
+        if cfg.max_steps is None and cfg.max_minutes is not None:
+            return cfg.lr * lr_factor(step, cfg.warmup_steps, time_fraction=train_seconds / (60 * cfg.max_minutes))
+        total = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * self.steps_per_epoch
+        return cfg.lr * lr_factor(step, cfg.warmup_steps, total_steps=total)
+
+    def _progress_bar(self) -> tqdm:
+        """The budget that stops the run: its steps, else its minutes (of training time), else all epochs."""
+        cfg, main = self.cfg, self.ranks.is_main
+        if cfg.max_steps is None and cfg.max_minutes is not None:
+            return tqdm(total=cfg.max_minutes, initial=min(self.train_seconds / 60, cfg.max_minutes), desc="train",
+                        unit="min", bar_format="{l_bar}{bar}| {n:.1f}/{total:.1f} min{postfix}", disable=not main)
+        total = cfg.max_steps if cfg.max_steps is not None else cfg.epochs * self.steps_per_epoch
+        return tqdm(total=total, initial=self.step, desc="train", unit="step", disable=not main)
 
     # ---- the loop ----------------------------------------------------------------------------------------
     def _loader(self) -> torch.utils.data.DataLoader:
@@ -350,7 +441,7 @@ class Trainer:
 
     def _train(self) -> dict:
         cfg = self.cfg
-        t_start, seconds_before = time.monotonic(), self.train_seconds
+        t_start, seconds_before = self.clock(), self.train_seconds
         if cfg.max_minutes is not None and seconds_before > 60 * cfg.max_minutes:
             print(f"the run has trained {seconds_before / 60:.1f} min of its {cfg.max_minutes} min budget: done")
             return self.progress()
@@ -358,9 +449,9 @@ class Trainer:
             print(f"the run has taken {self.step} of its max_steps = {cfg.max_steps} steps: done")
             return self.progress()
         main = self.ranks.is_main
-        bar = tqdm(total=cfg.epochs * self.steps_per_epoch, initial=self.step, desc="train", unit="step",
-                   disable=not main)
-        done = False
+        bar = self._progress_bar()
+        by_minutes = cfg.max_steps is None and cfg.max_minutes is not None
+        lr, done = self.lr_at(self.step, self.train_seconds), False
         while self.epoch < cfg.epochs and not done:
             # the epoch's batches depend on the seed and the epoch only, so a resumed epoch skips the ones done
             loader = self._loader()
@@ -376,19 +467,29 @@ class Trainer:
                 loss.backward()
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip))
                 self._check_finite("gradient norm", grad_norm)
+                # by time: the ranks' clocks differ slightly, their mean rate is every rank's
+                lr = distributed.mean(self.lr_at(self.step, self.train_seconds), self.device) \
+                    if by_minutes and self.ranks.world > 1 else self.lr_at(self.step, self.train_seconds)
+                for group in self.optimizer.param_groups:
+                    group["lr"] = lr
                 self.optimizer.step()
-                self.scheduler.step()
                 self.step += 1
                 self.epoch_step += 1
                 losses.append(step_loss)
                 if main:
-                    self.ema.update(self.policy)
+                    decay = ema_decay_at(self.step, cfg.ema_power, cfg.ema_decay)
+                    self.ema.update(self.policy, decay)
                     self.tensorboard.add_scalar("train/loss", step_loss, self.step)
                     self.tensorboard.add_scalar("train/grad_norm", grad_norm, self.step)
-                    self.tensorboard.add_scalar("train/lr", self.scheduler.get_last_lr()[0], self.step)
-                    bar.update(1)
-                    bar.set_postfix(loss=f"{step_loss:.4f}", epoch=self.epoch)
-                self.train_seconds = seconds_before + time.monotonic() - t_start
+                    self.tensorboard.add_scalar("train/lr", lr, self.step)  # the rate this step took
+                    self.tensorboard.add_scalar("train/ema_decay", decay, self.step)
+                self.train_seconds = seconds_before + self.clock() - t_start
+                if main:
+                    if by_minutes:
+                        bar.update(min(self.train_seconds / 60, cfg.max_minutes) - bar.n)
+                    else:
+                        bar.update(1)
+                    bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", step=self.step, epoch=self.epoch)
                 out_of_time = distributed.any_rank(  # every rank stops at the same step
                     cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes, self.device)
                 if (cfg.max_steps is not None and self.step >= cfg.max_steps) or out_of_time:
@@ -397,8 +498,9 @@ class Trainer:
             finished = self.epoch_step >= len(loader)  # else stopped inside the epoch
             if finished:
                 self.epoch, self.epoch_step = self.epoch + 1, 0
+            done = done or self.epoch >= cfg.epochs  # the end of the run, whichever budget ends it
             record = {"epoch": self.epoch, "step": self.step, "loss": float(np.mean(losses)),
-                      "lr": self.scheduler.get_last_lr()[0],
+                      "lr": lr,  # the rate the epoch's last step took
                       # of this rank's epoch (rank 0's in the log): the time spent waiting for batches
                       "data_wait_fraction": waited / max(time.monotonic() - t_epoch, 1e-9)}
             if main:
@@ -411,12 +513,16 @@ class Trainer:
         return self.progress()
 
     def _end_of_epoch(self, record: dict, finished: bool, done: bool) -> None:
-        """Rank 0: evaluate (every eval_every epochs), log, checkpoint (every checkpoint_every and at the end)."""
+        """Rank 0: validation errors (every valid_every epochs and at the end), evaluate (every eval_every epochs and
+        at the end; checkpoints/best by its success, a tie to the later), log, checkpoint (every checkpoint_every and
+        at the end)."""
         cfg = self.cfg
-        if finished and cfg.eval_every and self.epoch % cfg.eval_every == 0:
+        if self.valid_batch is not None and (done or (finished and self.epoch % cfg.valid_every == 0)):
+            record.update(validation_errors(self.ema.model, *self.valid_batch))
+        if cfg.eval_every and (done or (finished and self.epoch % cfg.eval_every == 0)):
             summary = self.evaluate(self.ema.model)
             record["eval_success"] = summary["success_rate"]
-            if summary["success_rate"] > self.best:
+            if summary["success_rate"] >= self.best:
                 self.best = summary["success_rate"]
                 self.save("best")
         self.log(record)

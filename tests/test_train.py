@@ -1,6 +1,8 @@
 """Training on a tiny generated demonstration file: the loss falls, checkpoints resume exactly, eval runs them."""
 
+import itertools
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -13,7 +15,7 @@ import torch
 from e3flow.dataset import DemoDataset
 from e3flow.errors import UserError
 from e3flow.policy import E3FlowPolicy
-from e3flow.train import TrainConfig, Trainer
+from e3flow.train import TrainConfig, Trainer, ema_decay_at, lr_factor, validation_errors
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,7 +100,9 @@ def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     before = fixed_loss(straight.policy)
     straight.train()
     run = tmp_path / "run"
-    Trainer(TrainConfig(**cfg, out=str(run), max_steps=3)).train()  # stops inside the first epoch (5 batches)
+    # the same 12-step schedule, stopped inside the first epoch (5 batches) after 3 steps by a time budget of
+    # 2.5 s on a clock that ticks 1 s per step
+    Trainer(TrainConfig(**cfg, out=str(run), max_steps=12, max_minutes=2.5 / 60), clock=itertools.count().__next__).train()
     rng_saved = torch.get_rng_state()
     resumed = Trainer(TrainConfig(**cfg, out=str(run), max_steps=12))
     assert resumed.step == 3 and torch.equal(torch.get_rng_state(), rng_saved)  # same step, same RNG
@@ -117,7 +121,9 @@ def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     events = tensorboard_events(run)
     steps = [e.step for e in events.Scalars("train/loss")]
     assert steps == list(range(1, 13))  # both runs, each step once, across the resume
-    assert {"train/grad_norm", "train/lr", "epoch/loss"} <= set(events.Tags()["scalars"])
+    assert {"train/grad_norm", "train/lr", "epoch/loss", "epoch/valid_pos_mm"} <= set(events.Tags()["scalars"])
+    assert {"valid_pos_mm", "valid_rot_deg", "valid_gripper_mm"} <= set(lines[-1])  # the held-out demo's errors
+    assert all(math.isfinite(lines[-1][k]) and lines[-1][k] >= 0 for k in ("valid_pos_mm", "valid_rot_deg"))
 
     res = subprocess.run([sys.executable, "-m", "apps", "eval", "--checkpoint", str(tmp_path / "run"),
                           "--episodes", "1", "--max-steps", "9", "--record", "1"],
@@ -190,3 +196,109 @@ def test_workers_and_reading_from_the_file_train_the_same_steps(tmp_path):
     np.testing.assert_allclose(step_losses(tmp_path / "workers"), step_losses(tmp_path / "plain"), rtol=1e-6)
     records = [json.loads(l) for l in (tmp_path / "workers" / "log.jsonl").read_text().splitlines()]
     assert all(0 <= r["data_wait_fraction"] <= 1 for r in records)
+
+
+def lrs(run: Path) -> list[float]:
+    return [e.value for e in tensorboard_events(run).Scalars("train/lr")]
+
+
+def test_schedule_spans_max_steps_peaks_after_warmup_and_ends_near_zero(tmp_path):
+    f = [lr_factor(k, 10, total_steps=200) for k in range(200)]
+    assert f[9] == max(f) == 1.0 and f[0] == 0.1  # linear warm-up to the peak at step 10
+    assert all(a >= b for a, b in zip(f[9:], f[10:])) and f[-1] < 1e-3  # then down to ~0 at the last step
+    assert lr_factor(110, 10, total_steps=210) == pytest.approx(0.5)  # the cosine's middle, halfway after warm-up
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = dict(data=str(data), batch_size=8, lr=1e-3, warmup_steps=2, epochs=10_000, fusion="none", augment=False,
+               checkpoint_every=100, max_steps=12)
+    trainer = Trainer(TrainConfig(**cfg, out=str(tmp_path / "run")))
+    assert trainer.lr_at(11, 0.0) < 0.03 * 1e-3  # over max_steps, not 10,000 epochs
+    trainer.train()
+    got = lrs(tmp_path / "run")
+    assert got == pytest.approx([1e-3 * lr_factor(k, 2, total_steps=12) for k in range(12)], rel=1e-6)
+    assert np.argmax(got) == 1 and got[-1] < 0.1 * max(got)
+    no_budget = Trainer(TrainConfig(**{**cfg, "max_steps": None, "epochs": 3}, out=str(tmp_path / "epochs")))
+    total = 3 * no_budget.steps_per_epoch
+    assert no_budget.lr_at(total - 1, 0.0) < 1e-3 * 0.03 and no_budget.lr_at(1, 0.0) == 1e-3
+
+
+def test_time_budget_schedule_follows_the_training_time_and_continues_on_resume(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = dict(data=str(data), out=str(tmp_path / "run"), batch_size=8, lr=1e-3, warmup_steps=2, epochs=10_000,
+               fusion="none", augment=False, checkpoint_every=100)
+    clock = itertools.count(0, 6).__next__  # 6 s per step: a 1-minute budget is 11 steps (stops past 60 s)
+    first = Trainer(TrainConfig(**cfg, max_minutes=1.0), clock=clock)
+    first.train()
+    assert first.step == 11 and first.train_seconds == 66
+    expected = [1e-3 * lr_factor(k, 2, time_fraction=6 * k / 60) for k in range(11)]
+    assert lrs(tmp_path / "run") == pytest.approx(expected, rel=1e-6, abs=1e-12)
+    assert expected[-1] == pytest.approx(0, abs=1e-12) and expected[0] == 0.5e-3  # warm-up, cosine by time
+    # resumed with a longer budget (72 s): the elapsed time goes on from the checkpoint's 66 s
+    again = Trainer(TrainConfig(**cfg, max_minutes=1.2), clock=itertools.count(0, 6).__next__)
+    assert again.train_seconds == 66
+    again.train()
+    assert again.step == 13
+    assert lrs(tmp_path / "run")[11:] == pytest.approx([1e-3 * lr_factor(11, 2, time_fraction=66 / 72),
+                                                        1e-3 * lr_factor(12, 2, time_fraction=72 / 72)], abs=1e-12)
+
+
+def test_ema_decay_follows_the_power_law_warmup(tmp_path):
+    assert ema_decay_at(1) == 0.0  # the first update copies the weights
+    assert ema_decay_at(11) == pytest.approx(1 - 11 ** (-2 / 3)) and ema_decay_at(1001) == pytest.approx(0.99, abs=1e-4)
+    assert ema_decay_at(10 ** 9) == 0.9999 and ema_decay_at(10 ** 9, max_decay=0.99) == 0.99
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = dict(data=str(data), batch_size=8, warmup_steps=1, epochs=50, fusion="none", augment=False)
+    one = Trainer(TrainConfig(**cfg, out=str(tmp_path / "one"), max_steps=1))
+    one.train()
+    for (name, e), p in zip(one.ema.model.named_parameters(), one.policy.parameters()):
+        assert torch.equal(e, p), name  # decay 0 at step 1 (a fixed 0.95 would keep 95 % of the initial weights)
+    three = Trainer(TrainConfig(**cfg, out=str(tmp_path / "three"), max_steps=3))
+    three.train()
+    decays = [e.value for e in tensorboard_events(tmp_path / "three").Scalars("train/ema_decay")]
+    assert decays == pytest.approx([ema_decay_at(k) for k in (1, 2, 3)], rel=1e-6)
+
+
+def test_validation_errors_measure_position_rotation_and_gripper(tmp_path):
+    ds = DemoDataset(make_file(tmp_path / "d.hdf5"), split="valid")
+    batch = {k: torch.stack([ds[i][k] for i in (0, 7)]) for k in ds[0]}
+    policy = E3FlowPolicy(E3FlowConfig_small())
+    start, n = policy.config.n_obs_steps - 1, policy.config.n_action_steps
+    truth = batch["action"][:, start: start + n]
+    angle = math.radians(10)
+    Rz = torch.tensor([[math.cos(angle), -math.sin(angle), 0], [math.sin(angle), math.cos(angle), 0], [0, 0, 1]])
+    moved = truth.clone()
+    moved[..., :3] += torch.tensor([0.003, 0.0, 0.004])  # 5 mm
+    moved[..., 3:6], moved[..., 6:9] = 2 * truth[..., 3:6] @ Rz.T, truth[..., 6:9] @ Rz.T  # 10 deg, unnormalised
+    moved[..., 9] += 0.002
+    policy.predict_action = lambda obs, noise: {"action": moved}
+    errors = validation_errors(policy, batch, torch.zeros(2, 16, 10))
+    assert errors == pytest.approx({"valid_pos_mm": 5.0, "valid_rot_deg": 10.0, "valid_gripper_mm": 2.0}, rel=1e-4)
+
+
+def E3FlowConfig_small():
+    from e3flow.config import E3FlowConfig
+
+    return E3FlowConfig.preset("cpu", fusion="none")
+
+
+def test_best_checkpoint_is_the_callbacks_best_success_later_on_a_tie(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")  # 2 training demos: 40 windows, 2 steps per epoch
+    successes, seen = iter([0.2, 0.5, 0.5, 0.1]), []
+
+    def evaluate(policy):
+        seen.append({k: v.clone() for k, v in policy.state_dict().items()})
+        return {"success_rate": next(successes)}
+
+    trainer = Trainer(TrainConfig(data=str(data), out=str(tmp_path / "run"), batch_size=20, warmup_steps=1, epochs=4,
+                                  fusion="none", augment=False, eval_every=1, valid_every=0), evaluate=evaluate)
+    trainer.train()
+    assert len(seen) == 4 and trainer.best == 0.5
+    best = E3FlowPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "best")
+    for name, value in best.state_dict().items():
+        torch.testing.assert_close(value, seen[2][name], msg=lambda m: f"{name}: {m}")  # the third: 0.5, later
+    lines = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["eval_success"] for r in lines] == [0.2, 0.5, 0.5, 0.1]
+    assert not any("valid_pos_mm" in r for r in lines)  # valid_every 0: none
