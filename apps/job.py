@@ -8,23 +8,37 @@ The report states the success rate it measured, whatever it is.
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import h5py
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display; before pyplot is imported
 import matplotlib.pyplot as plt  # noqa: E402
 
 from e3flow.policy import E3FlowPolicy  # noqa: E402
-from e3flow.train import TrainConfig, Trainer  # noqa: E402
+from e3flow.train import TrainConfig, Trainer, checkpoint_folder  # noqa: E402
 from envs import TASK_ENVS  # noqa: E402
 from envs.evaluate import evaluate  # noqa: E402
+from envs.seeds import EVAL_SEED, VALID_SEED, check_disjoint  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+#: the job's peak learning rate: with its schedule over the time budget (TrainConfig docs), measured on 8 fixed
+#: windows of a StackBlocks file (docs/training.md); 1e-4 leaves a 30-minute run far from fitted
+JOB_LR = 3e-3
+#: epochs between the twin validations that select checkpoints/best (when valid_episodes > 0)
+VALID_EVERY = 2
+
+
+def collection_seeds(data: Path) -> list[int]:
+    """The episode seeds of a demonstration file's demos (their data/demo_i ``seed`` attributes)."""
+    with h5py.File(data, "r") as f:
+        return [int(g.attrs["seed"]) for g in f["data"].values()]
 
 
 def loss_curve(log: Path, png: Path) -> None:
@@ -41,7 +55,10 @@ def loss_curve(log: Path, png: Path) -> None:
 
 
 def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Path, workers: int = 2,
-            preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None) -> dict:
+            preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None,
+            valid_episodes: int = 0, lr: float = JOB_LR) -> dict:
+    """``valid_episodes`` > 0: every VALID_EVERY epochs and at the end of training, that many twin episodes from
+    VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last."""
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
     data = out / f"{task}_{demos}demos.hdf5"
@@ -53,14 +70,22 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
 
     t0 = time.monotonic()
     run = out / "run"
-    # the time budget is the run's total: re-running a finished job does not train again
-    cfg = TrainConfig(task=task, data=str(data), out=str(run), preset=preset, epochs=10_000, batch_size=16,
-                      warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes, max_steps=train_steps)
-    trained = Trainer(cfg).train()
+    # the time budget is the run's total: re-running a finished job does not train again; the learning-rate
+    # schedule spans that budget (train_steps when set, else the minutes), not the 10,000 epochs
+    # no checkpoint is selected on episodes it was trained on, nor on those that score it
+    check_disjoint(collection_seeds(data), range(VALID_SEED, VALID_SEED + valid_episodes),
+                   range(EVAL_SEED, EVAL_SEED + episodes))
+    validate = functools.partial(evaluate, env_id=TASK_ENVS[task], episodes=valid_episodes, record=0,
+                                 seed=VALID_SEED, max_steps=max_eval_steps) if valid_episodes else None
+    cfg = TrainConfig(task=task, data=str(data), out=str(run), preset=preset, epochs=10_000, batch_size=16, lr=lr,
+                      warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes, max_steps=train_steps,
+                      eval_every=VALID_EVERY if valid_episodes else 0, eval_episodes=max(1, valid_episodes))
+    trained = Trainer(cfg, evaluate=validate).train()
     timings["train_s"] = round(time.monotonic() - t0, 1)
 
     t0 = time.monotonic()
-    policy = E3FlowPolicy.from_pretrained(run / "checkpoints" / "last")
+    checkpoint = checkpoint_folder(run) if valid_episodes else run / "checkpoints" / "last"  # best, else last
+    policy = E3FlowPolicy.from_pretrained(checkpoint)
     summary = evaluate(policy, TASK_ENVS[task], episodes, out / "eval", record=1, max_steps=max_eval_steps)
     timings["eval_s"] = round(time.monotonic() - t0, 1)
 

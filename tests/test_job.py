@@ -1,5 +1,6 @@
 """The default end-to-end job runs collect -> train -> evaluate -> report (smoke-sized here)."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -16,3 +17,26 @@ def test_default_job_writes_an_honest_report(tmp_path):
     report = (out / "report.md").read_text()
     assert "success rate" in report and "2 optimizer steps" in report
     assert (out / "loss.png").stat().st_size > 0 and (out / "eval" / "episode_000.mp4").stat().st_size > 0
+
+
+def test_job_validation_selects_best_on_disjoint_seeds(tmp_path):
+    """Twin validation from VALID_SEED during training picks checkpoints/best, which the job then evaluates; a demo
+    file collected on a validation seed is refused before training."""
+    import h5py
+    import pytest
+
+    from apps.job import run_job
+    from envs.seeds import VALID_SEED
+    from test_train import make_file
+
+    out = tmp_path / "job"
+    out.mkdir()
+    data = make_file(out / "stack_blocks_3demos.hdf5")  # the job reuses a complete file
+    result = run_job("stack_blocks", 3, 5.0, 1, out, workers=1, max_eval_steps=4, train_steps=2, valid_episodes=1)
+    lines = [json.loads(line) for line in (out / "run" / "log.jsonl").read_text().splitlines()]
+    assert "eval_success" in lines[-1] and "valid_pos_mm" in lines[-1]  # validated at the end of training
+    assert (out / "run" / "checkpoints" / "best" / "model.safetensors").is_file() and result["step"] == 2
+    with h5py.File(data, "a") as f:
+        f["data/demo_1"].attrs["seed"] = VALID_SEED
+    with pytest.raises(ValueError, match="collection and validation seeds overlap"):
+        run_job("stack_blocks", 3, 5.0, 1, out, workers=1, train_steps=4, valid_episodes=1)
