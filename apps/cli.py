@@ -21,7 +21,8 @@ from typing import Callable
 import torch
 
 from apps.doctor import run_doctor
-from apps.job import run_job
+from apps.job import JOB_LR, run_job
+from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
 from e3flow.dataset import read_hdf5
 from e3flow.devices import DEVICE_HELP, resolve_device
@@ -30,6 +31,7 @@ from e3flow.policy import E3FlowPolicy
 from e3flow.train import CHOICES, TrainConfig, Trainer, checkpoint_folder
 from envs import TASK_ENVS
 from envs.evaluate import evaluate
+from envs.seeds import VALID_SEED
 from envs.mimicgen import convert, evaluate_robosuite
 
 #: name -> (help line, function that adds its arguments, function that runs it and returns an exit code)
@@ -97,8 +99,10 @@ def _train_arguments(p: argparse.ArgumentParser) -> None:
 def _train(args: argparse.Namespace) -> int:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     cfg = TrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)})
-    # evaluation during training (every eval_every epochs) runs in the twin of the run's task
-    twin = functools.partial(evaluate, env_id=TASK_ENVS[cfg.task], episodes=cfg.eval_episodes, record=0)
+    # evaluation during training (every eval_every epochs) runs in the twin of the run's task, on the validation
+    # seeds: checkpoints/best is never selected on the final evaluation's (envs/seeds.py)
+    twin = functools.partial(evaluate, env_id=TASK_ENVS[cfg.task], episodes=cfg.eval_episodes, record=0,
+                             seed=VALID_SEED)
     print(Trainer(cfg, new_run=args.new_run, evaluate=twin if cfg.eval_every else None).train())
     return 0
 
@@ -146,12 +150,36 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="runs/default_job")
     p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")
     p.add_argument("--train-steps", type=int, default=None, help="stop training after this many steps (smoke runs)")
+    p.add_argument("--valid-episodes", type=int, default=0,
+                   help="twin episodes from the validation seeds that select checkpoints/best (0: use the last)")
+    p.add_argument("--lr", type=float, default=JOB_LR, help="peak learning rate (default: %(default)s)")
 
 
 @command("job", "the default end-to-end job: collect demos -> train -> evaluate -> report.md", _job_arguments)
 def _job(args: argparse.Namespace) -> int:
     run_job(args.task, args.demos, args.train_minutes, args.episodes, Path(args.out), args.workers,
-            max_eval_steps=args.max_eval_steps, train_steps=args.train_steps)
+            max_eval_steps=args.max_eval_steps, train_steps=args.train_steps, valid_episodes=args.valid_episodes,
+            lr=args.lr)
+    return 0
+
+
+def _overfit_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="demonstration file (envs/collect.py)")
+    p.add_argument("--task", default=None, choices=sorted(TASK_ENVS), help="twin task (default: the file's)")
+    p.add_argument("--demos", type=int, default=2)
+    p.add_argument("--train-minutes", type=float, default=10.0)
+    p.add_argument("--train-steps", type=int, default=None, help="stop training after this many steps (smoke runs)")
+    p.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=2, help="evaluation processes")
+    p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")
+    p.add_argument("--out", default="runs/overfit")
+
+
+@command("overfit", "train on a few demos, then replay their own episodes closed loop (a diagnostic)",
+         _overfit_arguments)
+def _overfit(args: argparse.Namespace) -> int:
+    run_overfit(Path(args.data), args.task or task_of_file(args.data), args.demos, args.train_minutes, Path(args.out),
+                lr=args.lr, train_steps=args.train_steps, max_eval_steps=args.max_eval_steps, workers=args.workers)
     return 0
 
 

@@ -21,7 +21,6 @@ import matplotlib
 matplotlib.use("Agg")  # files only, no display; before pyplot is imported
 import matplotlib.pyplot as plt  # noqa: E402
 
-from e3flow.policy import E3FlowPolicy  # noqa: E402
 from e3flow.train import TrainConfig, Trainer, checkpoint_folder  # noqa: E402
 from envs import TASK_ENVS  # noqa: E402
 from envs.evaluate import evaluate  # noqa: E402
@@ -85,8 +84,8 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
 
     t0 = time.monotonic()
     checkpoint = checkpoint_folder(run) if valid_episodes else run / "checkpoints" / "last"  # best, else last
-    policy = E3FlowPolicy.from_pretrained(checkpoint)
-    summary = evaluate(policy, TASK_ENVS[task], episodes, out / "eval", record=1, max_steps=max_eval_steps)
+    summary = evaluate(None, TASK_ENVS[task], episodes, out / "eval", record=1, max_steps=max_eval_steps,
+                       workers=workers, checkpoint=checkpoint)
     timings["eval_s"] = round(time.monotonic() - t0, 1)
 
     loss_curve(run / "log.jsonl", out / "loss.png")

@@ -22,6 +22,9 @@ from pathlib import Path
 
 import torch
 
+#: NetworkConfig overrides that make this checkout's network the baseline's (2026-12-15 main, 82f2f72): its U-Net
+#: normalised each time step alone; the default is now statistics over the sequence (same parameters, same cost)
+SAME_NETWORK = {"unet_norm": "step"}
 #: cpu at the default job's batch, paper at the largest batch that trains in seconds per step here
 BATCHES = {"cpu": 16, "paper": 2}
 
@@ -40,12 +43,19 @@ def batch(B: int, seed: int = 0) -> dict:
             "noise": torch.randn(B, 16, 10, generator=g), "noise_times": torch.rand(B, 3, generator=g)}
 
 
-def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: str | None) -> dict:
-    """One process's figures (and, with grads_out, its loss and gradients on the batch with the weights state_in)."""
+def make_policy(preset: str, network: dict | None = None):
     from e3flow import E3FlowConfig, E3FlowPolicy
+    from e3flow.model.network import NetworkConfig
 
     torch.manual_seed(0)
-    policy = E3FlowPolicy(E3FlowConfig.preset(preset)).train()
+    return E3FlowPolicy(E3FlowConfig(network=NetworkConfig.preset(preset, **(network or {})))).train()
+
+
+def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: str | None,
+            network: dict | None = None) -> dict:
+    """One process's figures (and, with grads_out, its loss and gradients on the batch with the weights state_in);
+    ``network``: NetworkConfig overrides."""
+    policy = make_policy(preset, network)
     if state_in:
         policy.load_state_dict(torch.load(state_in))
     data = batch(B)
@@ -82,13 +92,11 @@ def _graph(policy, data) -> torch.Tensor:
 
 
 def compare(preset: str, B: int, steps: int, baseline: Path) -> None:
-    from e3flow import E3FlowConfig, E3FlowPolicy
-
+    """Both checkouts on the same network: this checkout with the baseline's U-Net norm (see SAME_NETWORK)."""
     with tempfile.TemporaryDirectory() as tmp:
         state, new_g, old_g = (str(Path(tmp) / n) for n in ("state.pt", "new.pt", "old.pt"))
-        torch.manual_seed(0)
-        torch.save(E3FlowPolicy(E3FlowConfig.preset(preset)).state_dict(), state)
-        new = measure(preset, B, steps, state, new_g)
+        torch.save(make_policy(preset, SAME_NETWORK).state_dict(), state)
+        new = measure(preset, B, steps, state, new_g, SAME_NETWORK)
         env = {**os.environ, "PYTHONPATH": str(baseline)}
         code = (f"import sys, json; sys.path.insert(0, {str(Path(__file__).parent)!r}); import training; "
                 f"print(json.dumps(training.measure({preset!r}, {B}, {steps}, {state!r}, {old_g!r})))")

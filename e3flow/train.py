@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -43,6 +44,7 @@ from e3flow.errors import DictConfig, UserError
 from e3flow.files import atomic_write
 from e3flow.model.fusion import FUSION_MODES
 from e3flow.model.network import PRESETS
+from e3flow.model.point_encoder import first_level_graph
 from e3flow.policy import E3FlowPolicy
 
 #: the allowed values of TrainConfig's choice fields (also the CLI's choices; the task names are the task side's,
@@ -293,9 +295,12 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
+        policy_cfg = E3FlowConfig.preset(cfg.preset, method=cfg.method, fusion=cfg.fusion)
+        # the first encoder level's graph, once per frame at loading instead of in every step (DemoDataset)
+        graph = functools.partial(first_level_graph, m=policy_cfg.network.encoder_points[0], k=policy_cfg.network.knn_k)
         self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment,
-                                     in_memory=cfg.in_memory, sample_noise=True)
-        self.policy = E3FlowPolicy(E3FlowConfig.preset(cfg.preset, method=cfg.method, fusion=cfg.fusion))
+                                     in_memory=cfg.in_memory, sample_noise=True, point_graph=graph)
+        self.policy = E3FlowPolicy(policy_cfg)
         self.policy.normalizer.fit(**self.train_set.normalizer_stats())
         self.policy.to(self.device)  # before the optimizer and the EMA copy: their state is made on the device
         distributed.start(self.ranks, self.device)

@@ -41,7 +41,9 @@ from envs.experts import EXPERTS, run_expert
 from envs.tasks import TASKS_REVISION
 from envs.twin import CONTROL_FREQ, HEAD_EYE, HEAD_K, HEAD_SIZE, HEAD_TARGET, SIM_FREQ
 
-FORMAT_VERSION = 1
+#: raised whenever what a file holds changes (2: the head cloud without the robot, cropped in the table's frame,
+#: with 32 table points)
+FORMAT_VERSION = 2
 MAX_ATTEMPTS_PER_DEMO = 20
 
 

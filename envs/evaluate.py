@@ -124,21 +124,27 @@ def _worker(job: tuple) -> tuple[list[dict], list[float]]:
 
 def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = None, record: int = 1,
              tilt_deg: float = 0.0, seed: int = EVAL_SEED, max_steps: int | None = None, workers: int = 1,
-             checkpoint: str | Path | None = None, device: str | torch.device = "cpu") -> dict:
+             checkpoint: str | Path | None = None, device: str | torch.device = "cpu",
+             seeds: list[int] | None = None) -> dict:
     """The policy's chunks (``predict_action`` on the last ``n_obs_steps`` observations, ``n_action_steps``
     actions executed each) from seeds seed, seed + 1, ...; the latency is the median of what predict_action
     reports per chunk (its ``timing``). The first ``record`` episodes are written to ``out_dir`` as mp4.
 
     ``workers`` > 1 runs the episodes in that many processes, each loading ``checkpoint`` (a folder with
     config.json + model.safetensors) onto ``device`` with cpu_count // workers torch threads; the results are
-    those of one process, in seed order. ``policy`` may be None when ``checkpoint`` is given.
+    those of one process, in seed order. ``policy`` may be None when ``checkpoint`` is given. ``seeds``: an
+    explicit list of episode seeds instead of seed .. seed + episodes - 1 (videos: its first ``record``).
     """
     limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
     out_dir = Path(out_dir) if out_dir is not None else None
     if out_dir is not None:
         out_dir.mkdir(parents=True, exist_ok=True)
-    seeds = list(range(seed, seed + episodes))
-    common = dict(env_id=env_id, limit=limit, out_dir=out_dir, record_below=seed + record, tilt_deg=tilt_deg,
+    if seeds is None:
+        seeds = list(range(seed, seed + episodes))
+    else:
+        seeds, seed, episodes = sorted(seeds), min(seeds), len(seeds)
+    recorded = seeds[record - 1] + 1 if record else seed
+    common = dict(env_id=env_id, limit=limit, out_dir=out_dir, record_below=recorded, tilt_deg=tilt_deg,
                   first_seed=seed)
     workers = max(1, min(int(workers), episodes))
     if workers > 1:

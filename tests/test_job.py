@@ -40,3 +40,17 @@ def test_job_validation_selects_best_on_disjoint_seeds(tmp_path):
         f["data/demo_1"].attrs["seed"] = VALID_SEED
     with pytest.raises(ValueError, match="collection and validation seeds overlap"):
         run_job("stack_blocks", 3, 5.0, 1, out, workers=1, train_steps=4, valid_episodes=1)
+
+
+def test_overfit_check_replays_the_trained_demos_own_seeds(tmp_path):
+    from apps.overfit import run_overfit
+    from test_train import make_file
+
+    data = make_file(tmp_path / "d.hdf5", n_demos=4)
+    result = run_overfit(data, "stack_blocks", 2, 5.0, tmp_path / "overfit", train_steps=2, max_eval_steps=4,
+                         workers=1)
+    summary = json.loads(Path(result["summary"]).read_text())
+    assert result["step"] == 2 and len(result["demos"]) == 2
+    # the seeds of exactly the demos it trained on (make_file gives demo_i seed i), one episode each
+    assert result["seeds"] == sorted(int(n.split("_")[-1]) for n in result["demos"])
+    assert [e["seed"] for e in summary["episodes_detail"]] == result["seeds"]

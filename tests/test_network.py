@@ -30,7 +30,7 @@ from e3flow.model.point_encoder import (
     knn,
 )
 from e3flow.model.proprio import action_to_irreps, irreps_to_action, proprio_to_irreps
-from e3flow.model.unet import EFiLM, SphericalTemporalUNet
+from e3flow.model.unet import UNET_NORMS, EFiLM, SphericalTemporalUNet
 
 LMAX = 2
 IRREPS = o3.Irreps("0e + 1o + 2e")  # one channel of degrees 0, 1, 2 in e3nn's basis and layout
@@ -225,12 +225,13 @@ def test_efilm_equivariant_and_keeps_sign_of_scalars():
     assert (film(h_flip, film.modulation(cond), time)[:, :, 0] - y[:, :, 0]).abs().max() > 1e-3
 
 
-def small_unet():
-    return randomise(SphericalTemporalUNet(LMAX, 3, 6, down_dims=(8, 12, 16), kernel=5, time_dim=8))
+def small_unet(norm="sequence"):
+    return randomise(SphericalTemporalUNet(LMAX, 3, 6, down_dims=(8, 12, 16), kernel=5, time_dim=8, norm=norm))
 
 
-def test_unet_equivariant():
-    unet = small_unet()
+@pytest.mark.parametrize("norm", UNET_NORMS)
+def test_unet_equivariant(norm):
+    unet = small_unet(norm)
     x, t, cond = torch.randn(2, 16, 9, 3), torch.rand(2, 1), torch.randn(2, 9, 6)
     y = unet(x, t, cond)
     assert y.shape == x.shape

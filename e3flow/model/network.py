@@ -24,7 +24,7 @@ from e3flow.model.fusion import FUSION_MODES, Fusion
 from e3flow.model.image_encoder import ResNet18
 from e3flow.model.point_encoder import PointCloudEncoder
 from e3flow.model.proprio import ACTION_CHANNELS, PROPRIO_CHANNELS, proprio_to_irreps
-from e3flow.model.unet import SphericalTemporalUNet
+from e3flow.model.unet import UNET_NORMS, SphericalTemporalUNet
 
 #: NetworkConfig.preset(name): overrides of the defaults
 PRESETS = {
@@ -65,6 +65,9 @@ class NetworkConfig(DictConfig):
     """How the eye-in-hand image enters: 'fem' (cross-attention + gate), 'cat' (concatenation), 'none'."""
     unet_down_dims: tuple[int, ...] = (200, 400, 800)
     """Irreps channels of the U-Net levels."""
+    unet_norm: str = "sequence"
+    """The U-Net's norms (unet.UNET_NORMS): "sequence" takes statistics over the whole action sequence (time and
+    channel groups), so the predicted velocity scales with its input; "step" normalises each time step alone."""
     unet_kernel: int = 5
     """Temporal kernel size."""
     time_dim: int = 128
@@ -78,6 +81,8 @@ class NetworkConfig(DictConfig):
         self.unet_down_dims = tuple(self.unet_down_dims)
         if self.fusion not in FUSION_MODES:
             raise ValueError(f"NetworkConfig.fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
+        if self.unet_norm not in UNET_NORMS:
+            raise ValueError(f"NetworkConfig.unet_norm must be one of {UNET_NORMS}, got {self.unet_norm!r}")
         if len(self.encoder_channels) != len(self.encoder_points):
             raise ValueError("NetworkConfig.encoder_channels and encoder_points need one entry per level")
         if self.lmax < 1:
@@ -101,7 +106,7 @@ class E3FlowNetwork(nn.Module):
         self.image = ResNet18(cfg.image_dim, cfg.image_width) if self.fusion.uses_image else None
         self.cond_channels = cfg.n_obs_steps * (cfg.visual_dim + PROPRIO_CHANNELS)
         self.unet = SphericalTemporalUNet(cfg.lmax, ACTION_CHANNELS, self.cond_channels, cfg.unet_down_dims,
-                                          cfg.unet_kernel, cfg.time_dim, cfg.n_times)
+                                          cfg.unet_kernel, cfg.time_dim, cfg.n_times, norm=cfg.unet_norm)
 
     def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None) -> torch.Tensor:
         """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + 4)). See module docstring.
