@@ -143,9 +143,11 @@ def _eval(args: argparse.Namespace) -> int:
 
 def _job_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="stack_blocks")
-    p.add_argument("--demos", type=int, default=10)
-    p.add_argument("--train-minutes", type=float, default=30.0)
-    p.add_argument("--episodes", type=int, default=5)
+    # as measured (README, "Learning"): 50 demos (5.5 min to collect), 45 min of training, 20 evaluation
+    # episodes in 2 processes (3 min): about 55 min on a 2-core machine
+    p.add_argument("--demos", type=int, default=50)
+    p.add_argument("--train-minutes", type=float, default=45.0)
+    p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="runs/default_job")
     p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")
