@@ -32,6 +32,8 @@ def torchrun(data, out, max_steps: int) -> None:
 def test_two_gloo_processes_take_the_steps_of_one_and_resume(tmp_path):
     torch.set_num_threads(1)
     data = make_file(tmp_path / "d.hdf5")  # 40 training samples: 5 global batches of 8 (4 per rank) an epoch
+    # the learning-rate schedule spans max_steps, so the one process stops and resumes at the same steps
+    Trainer(TrainConfig(**CFG, data=str(data), out=str(tmp_path / "one"), max_steps=3)).train()
     one = Trainer(TrainConfig(**CFG, data=str(data), out=str(tmp_path / "one"), max_steps=7))
     one.train()
     run = tmp_path / "ddp"

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import envs  # noqa: F401
-from envs.observation import WORKSPACE
+from envs.observation import N_TABLE, TABLE_BAND, WORKSPACE
 from envs.tasks.common import actor_matrix, rot_y, rot_z, set_actor
 
 TASKS = ["StoringToys-v1", "BottlePlace-v1", "StackBlocks-v1", "Assembly-v1"]
@@ -58,8 +58,12 @@ def test_observation_is_the_policys_and_inside_the_workspace(env):
     cloud = obs["point_cloud"][0].numpy()
     assert np.isfinite(cloud).all()
     lo, hi = WORKSPACE
-    assert (cloud[:, :3] >= lo - 1e-6).all() and (cloud[:, :3] <= hi + 1e-6).all()
-    assert len(np.unique(cloud[:, :3].round(4), axis=0)) > 900  # real samples, not one point repeated
+    scene, table = cloud[:-N_TABLE, :3], cloud[-N_TABLE:, :3]  # the scene above the table, then its plane
+    assert (scene >= lo - 1e-6).all() and (scene <= hi + 1e-6).all()
+    assert (np.abs(table[:, 2]) <= TABLE_BAND + 1e-6).all()
+    # real samples, not one point repeated: every scene pixel the 160x120 head camera sees without the robot
+    # (227-521 on seed 3 of the four tasks) is in the cloud, the rest are repeats
+    assert len(np.unique(scene.round(4), axis=0)) > 200
     obs, reward, terminated, truncated, info = env.step(env.unwrapped.tcp_matrix()[:3, [3, 0, 1]].T.reshape(-1).tolist() + [0.03])
     assert obs["robot0_eef_pos"].shape == (1, 3) and not bool(info["success"][0])
 
