@@ -45,6 +45,15 @@ class IKResult:
     status: tuple = ()  # solve_nearest only: per pose "exact", "projected" or "held"
 
 
+def pose_matrices(poses) -> torch.Tensor:
+    """Poses (T, 10) actions or (T, 4, 4) matrices -> (T, 4, 4) float64; ValueError naming a non-finite pose."""
+    poses = np.asarray(poses, float)
+    if poses.shape[-1] != 10 and not np.isfinite(poses).all():
+        k = int(np.flatnonzero(~np.isfinite(poses.reshape(len(poses), -1)).all(1))[0])
+        raise ValueError(f"pose {k} is not finite: {poses[k].tolist()}")
+    return action_to_matrix(poses) if poses.shape[-1] == 10 else torch.as_tensor(poses, dtype=torch.float64)
+
+
 class PiperIK:
     def __init__(self, pos_tolerance: float = 5e-4, rot_tolerance: float = np.radians(0.3),
                  max_step: float = 0.6, max_iterations: int = 60, lr: float = 1.0):
@@ -88,11 +97,7 @@ class PiperIK:
         ``extra_seeds`` (M, 6) adds starting points (e.g. for a reachability check far from the current joints);
         per pose, the converged solution nearest to q_seed wins.
         """
-        poses = np.asarray(poses, float)
-        if poses.shape[-1] != 10 and not np.isfinite(poses).all():
-            k = int(np.flatnonzero(~np.isfinite(poses.reshape(len(poses), -1)).all(1))[0])
-            raise ValueError(f"pose {k} is not finite: {poses[k].tolist()}")
-        T = action_to_matrix(poses) if poses.shape[-1] == 10 else torch.as_tensor(poses, dtype=torch.float64)
+        T = pose_matrices(poses)
         seed = np.asarray(q_seed, float).reshape(6)
         seeds = seed[None] if extra_seeds is None else np.vstack([seed, np.asarray(extra_seeds, float).reshape(-1, 6)])
         q, pos_err, rot_err = self._solve(T, seeds, nearest_to=seed, any_converged=extra_seeds is None)
@@ -131,11 +136,7 @@ class PiperIK:
         is the previous waypoint's, measured against the held pose). ``ok`` is True only when all are exact;
         ``message`` names the first pose that is not.
         """
-        poses = np.asarray(poses, float)
-        if poses.shape[-1] != 10 and not np.isfinite(poses).all():
-            k = int(np.flatnonzero(~np.isfinite(poses.reshape(len(poses), -1)).all(1))[0])
-            raise ValueError(f"pose {k} is not finite: {poses[k].tolist()}")
-        T = action_to_matrix(poses) if poses.shape[-1] == 10 else torch.as_tensor(poses, dtype=torch.float64)
+        T = pose_matrices(poses)
         prev = np.asarray(q_seed, float).reshape(6)
         # Both solves stop once no seed improves (an unreachable pose stalls within ~10 iterations; 60 without
         # the stop cost 130 ms a pose here); a reachable pose stopped early is at worst projected, a mm off.
