@@ -45,17 +45,6 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> list[float]:
     return [max(0.0, centre - half), min(1.0, centre + half)]
 
 
-def _held(twin, failures_before: int, target_before) -> int:
-    """1 when the step just taken did not execute its pose: the twin reported an IK failure for it and kept
-    its joint target (it holds the last target when the pose misses by more than it tracks). For a twin that
-    does not list its held steps itself (``ik_held``)."""
-    failures = getattr(twin, "ik_failures", None) or []
-    if len(failures) <= failures_before:
-        return 0
-    target = getattr(twin, "joint_target", None)
-    return int(target is not None and target_before is not None and np.array_equal(target, target_before))
-
-
 def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = None, record_below: int = 0,
                  tilt_deg: float = 0.0, first_seed: int = 0) -> tuple[list[dict], list[float]]:
     """The episode loop: one episode per seed -> (per-episode results, per-chunk latencies). Episodes from
@@ -78,7 +67,7 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
             start = twin.stage_start() if stages else None
             stage = 0
             chunk: list[torch.Tensor] = []
-            frames, success, steps, held = [], False, 0, 0
+            frames, success, steps = [], False, 0
             while steps < limit:
                 history.push(to_policy_obs(obs))
                 if not chunk:  # a new chunk when the last one is used up
@@ -86,11 +75,8 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
                     latencies.append(out["timing"]["total_ms"])
                     chunk = list(out["action"].unbind(1))
                 action = chunk.pop(0)
-                failures_before = len(getattr(twin, "ik_failures", None) or [])
-                target_before = getattr(twin, "joint_target", None)
                 obs, _, terminated, truncated, info = env.step(action[0].cpu().numpy())
                 steps += 1
-                held += _held(twin, failures_before, target_before)
                 if stages:
                     stage = max(stage, twin.stage(start))
                 if record and seed < record_below:
@@ -102,11 +88,9 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
                     break
             if frames:
                 write_mp4(frames, out_dir / f"episode_{seed - first_seed:03d}.mp4")
-            if getattr(twin, "ik_held", None) is not None:  # the twin's own record, where it keeps one
-                held = len(twin.ik_held)
-            results.append({"seed": seed, "success": success, "steps": steps,
-                            "ik_failures": len(getattr(twin, "ik_failures", None) or []), "steps_held": int(held),
-                            "steps_projected": len(getattr(twin, "ik_projected", None) or []),
+            # the twin's own per-episode records of the poses its IK did not reach exactly (PiperTwinEnv)
+            results.append({"seed": seed, "success": success, "steps": steps, "ik_failures": len(twin.ik_failures),
+                            "steps_held": len(twin.ik_held), "steps_projected": len(twin.ik_projected),
                             "stage": stages[stage] if stages else None})
     finally:
         env.close()

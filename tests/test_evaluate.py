@@ -143,14 +143,9 @@ def test_workers_give_the_results_of_one_process(tmp_path):
         evaluate(policy, "StackBlocks-v1", 2, workers=2, max_steps=2)
 
 
-def test_held_steps_without_the_twins_own_record_and_stage_counts():
-    from envs.evaluate import _held, summarise
+def test_summary_counts_stages_and_means():
+    from envs.evaluate import summarise
 
-    twin = SimpleNamespace(ik_failures=[(0, "miss")], joint_target=np.zeros(6))
-    assert _held(twin, 0, np.zeros(6)) == 1  # a failure, and the target kept
-    assert _held(twin, 0, np.ones(6)) == 0  # a failure, but the target moved (tracked, or projected)
-    assert _held(twin, 1, np.zeros(6)) == 0  # no new failure this step
-    assert _held(SimpleNamespace(), 0, None) == 0
     rows = [dict(seed=s, success=st == "placed", steps=10, ik_failures=f, steps_held=h, steps_projected=0, stage=st)
             for s, (st, f, h) in enumerate([("none", 4, 2), ("lifted", 0, 0), ("placed", 2, 0), ("grasped", 0, 0)])]
     s = summarise(rows, [5.0, 7.0, 9.0], ("none", "reached", "grasped", "lifted", "placed"))
