@@ -6,7 +6,6 @@ import time
 from types import SimpleNamespace
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch
 from mani_skill.utils.structs.pose import Pose
