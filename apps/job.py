@@ -34,10 +34,10 @@ JOB_LR = 3e-3
 VALID_EVERY = 2
 
 
-def collection_seeds(data: Path) -> list[int]:
-    """The episode seeds of a demonstration file's demos (their data/demo_i ``seed`` attributes)."""
+def collection_seeds(data: Path, names: list[str] | None = None) -> list[int]:
+    """The episode seeds of a demonstration file's demos ``names`` (default: all; their data/demo_i ``seed``)."""
     with h5py.File(data, "r") as f:
-        return [int(g.attrs["seed"]) for g in f["data"].values()]
+        return [int(f["data"][name].attrs["seed"]) for name in (names or list(f["data"]))]
 
 
 def loss_curve(log: Path, png: Path) -> None:

@@ -14,16 +14,11 @@ from pathlib import Path
 
 import h5py
 
+from apps.job import collection_seeds
 from e3flow.errors import UserError
 from e3flow.train import TrainConfig, Trainer
 from envs import TASK_ENVS
 from envs.evaluate import evaluate
-
-
-def demo_seeds(data: Path, names: list[str]) -> list[int]:
-    """The episode seeds of the demos ``names`` (data/demo_i ``seed`` attributes)."""
-    with h5py.File(data, "r") as f:
-        return [int(f["data"][name].attrs["seed"]) for name in names]
 
 
 def task_of_file(data: str | Path) -> str:
@@ -45,7 +40,7 @@ def run_overfit(data: Path, task: str, demos: int, train_minutes: float, out: Pa
                       max_steps=train_steps)
     trainer = Trainer(cfg)
     trained = trainer.train()
-    seeds = demo_seeds(data, trainer.train_set.names)
+    seeds = collection_seeds(data, trainer.train_set.names)
     summary = evaluate(None, TASK_ENVS[task], len(seeds), out / "eval", record=1, seeds=seeds,
                        max_steps=max_eval_steps, workers=workers, checkpoint=out / "run" / "checkpoints" / "last")
     result = {"demos": trainer.train_set.names, "seeds": seeds, "success_rate": summary["success_rate"],
