@@ -37,7 +37,8 @@ class E3FlowConfig(DictConfig):
     """Wrist images larger than this are centre-cropped to image_crop x image_crop (no resizing); training's
     random crop (DemoDataset augment) has the same size, so the network sees one image scale. None: no crop."""
     fusion: str = "fem"
-    """Image fusion: 'fem', 'cat', 'none' (point cloud only). The source of truth for network.fusion."""
+    """Image fusion: 'fem', 'cat', 'none' (point cloud only). The source of truth for network.fusion (E3Flow's
+    network only: the baselines "dp" and "dp3" ignore it)."""
     network: NetworkConfig = field(default_factory=NetworkConfig)
     """Network sizes."""
 
@@ -67,6 +68,8 @@ class E3FlowConfig(DictConfig):
         return self.num_inference_steps or DEFAULT_STEPS[self.method]
 
     @classmethod
-    def preset(cls, name: str, **overrides) -> "E3FlowConfig":
-        """'paper' or 'cpu' network sizes; any field can be overridden (``method="ddpm"``...)."""
-        return cls(network=NetworkConfig.preset(name), **overrides)
+    def preset(cls, name: str, architecture: str = "e3flow", **overrides) -> "E3FlowConfig":
+        """'paper' or 'cpu' network sizes of ``architecture`` (NetworkConfig.architecture: "e3flow", or the baselines
+        "dp", "dp3"); any field can be overridden (``method="ddpm"``...). The method is not the architecture's:
+        DP's papers sample with DDPM-100 / DDIM-10, DP3 with DDIM-10, so pass ``method`` for their setting."""
+        return cls(network=NetworkConfig.preset(name, architecture=architecture), **overrides)

@@ -29,8 +29,7 @@ from contract.rotations import quat_xyzw_to_matrix
 from e3flow.config import E3FlowConfig
 from e3flow.files import atomic_write
 from e3flow.generative import make_method
-from e3flow.model.network import E3FlowNetwork
-from e3flow.model.proprio import action_to_irreps, irreps_to_action
+from e3flow.model.network import make_network
 
 
 class Normalizer(nn.Module):
@@ -88,10 +87,13 @@ class Normalizer(nn.Module):
             xyz = torch.cat([xyz, self._affine("colour", cloud[..., 3:])], -1)
         image = obs["robot0_eye_in_hand_image"]
         image = self._affine("image", image.transpose(2, -1)).transpose(2, -1)
-        return dict(point_cloud=xyz, image=image, eef_pos=(eef - center[:, None]) / self.pos_scale,
-                    eef_rot=quat_xyzw_to_matrix(obs["robot0_eef_quat"]),
-                    gripper=self._affine("gripper", obs["robot0_gripper_qpos"]),
-                    center=torch.zeros_like(center)), center
+        out = dict(point_cloud=xyz, image=image, eef_pos=(eef - center[:, None]) / self.pos_scale,
+                   eef_rot=quat_xyzw_to_matrix(obs["robot0_eef_quat"]),
+                   gripper=self._affine("gripper", obs["robot0_gripper_qpos"]),
+                   center=torch.zeros_like(center))
+        if "head_image" in obs:  # DP's head camera, [0, 1] -> [-1, 1] (a fixed map: no statistics to fit or save)
+            out["head_image"] = obs["head_image"] * 2 - 1
+        return out, center
 
     def action(self, action: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
         pos = (action[..., :3] - center[:, None]) / self.pos_scale
@@ -108,6 +110,9 @@ def validate_observation(obs: dict, cfg: E3FlowConfig, needs_image: bool) -> Non
     expected = {"point_cloud": None, "robot0_eef_pos": (3,), "robot0_eef_quat": (4,), "robot0_gripper_qpos": (2,)}
     if needs_image:
         expected["robot0_eye_in_hand_image"] = (3, None, None)
+    # DP's head camera (NetworkConfig.head_image): required by that network, checked wherever it is given to "dp"
+    if cfg.network.architecture == "dp" and (cfg.network.head_image or "head_image" in obs):
+        expected["head_image"] = (3, None, None)
     B = None
     for key, tail in expected.items():
         if key not in obs:
@@ -147,7 +152,7 @@ class E3FlowPolicy(nn.Module):
     def __init__(self, config: E3FlowConfig):
         super().__init__()
         self.config = config
-        self.network = E3FlowNetwork(config.network)
+        self.network = make_network(config.network)  # E3Flow's, or a baseline's (NetworkConfig.architecture)
         self.normalizer = Normalizer()
         self.method = make_method(config)
         self.reset()
@@ -156,11 +161,7 @@ class E3FlowPolicy(nn.Module):
     def _model(self, cond):
         """The method's model(x, t) on 10-D actions; the condition's FiLM terms are computed here, once."""
         prepared = self.network.prepare(cond)
-
-        def velocity(x, t):
-            x = action_to_irreps(x, self.config.network.lmax)
-            return irreps_to_action(self.network.denoise(x, t, prepared=prepared))
-        return velocity
+        return lambda x, t: self.network.predict(x, t, prepared)
 
     def _encode(self, obs: dict) -> tuple[torch.Tensor, torch.Tensor]:
         """Raw observation (B, To, *) on the policy's device -> (condition, centre (B, 3)); the same at training

@@ -43,13 +43,14 @@ from e3flow.devices import PRECISIONS, autocast, check_device_name, resolve_devi
 from e3flow.errors import DictConfig, UserError
 from e3flow.files import atomic_write
 from e3flow.model.fusion import FUSION_MODES
-from e3flow.model.network import PRESETS
+from e3flow.model.network import ARCHITECTURES, PRESETS
 from e3flow.model.point_encoder import first_level_graph
 from e3flow.policy import E3FlowPolicy
 
 #: the allowed values of TrainConfig's choice fields (also the CLI's choices; the task names are the task side's,
 #: checked by the application that evaluates them)
-CHOICES = {"preset": sorted(PRESETS), "method": METHODS, "fusion": FUSION_MODES, "precision": PRECISIONS}
+CHOICES = {"preset": sorted(PRESETS), "architecture": ARCHITECTURES, "method": METHODS, "fusion": FUSION_MODES,
+           "precision": PRECISIONS}
 #: fields an existing run may change on resume: when to stop, checkpoint and evaluate, and where it computes, never
 #: what is trained (the method, sizes, data, batches, schedule or seed of the optimizer steps already taken).
 #: ``precision`` is one of them although bf16 rounds the forward pass differently: the weights, gradients and
@@ -74,6 +75,9 @@ class TrainConfig(DictConfig):
     """Run folder; an existing run resumes from its last checkpoint, with the same settings."""
     preset: str = "cpu"
     """Network preset: 'cpu' or 'paper'."""
+    architecture: str = "e3flow"
+    """The policy's network (NetworkConfig.architecture): 'e3flow', or the baselines 'dp' (Diffusion Policy) and
+    'dp3' (3D Diffusion Policy), trained here the same way on the same data and augmentation."""
     method: str = "rectified_flow"
     """Generative method of the policy (E3FlowConfig.method)."""
     fusion: str = "fem"
@@ -295,9 +299,11 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
-        policy_cfg = E3FlowConfig.preset(cfg.preset, method=cfg.method, fusion=cfg.fusion)
-        # the first encoder level's graph, once per frame at loading instead of in every step (DemoDataset)
-        graph = functools.partial(first_level_graph, m=policy_cfg.network.encoder_points[0], k=policy_cfg.network.knn_k)
+        policy_cfg = E3FlowConfig.preset(cfg.preset, architecture=cfg.architecture, method=cfg.method, fusion=cfg.fusion)
+        # the first encoder level's graph, once per frame at loading instead of in every step (DemoDataset); E3Flow's
+        # point encoder alone reads it
+        graph = (functools.partial(first_level_graph, m=policy_cfg.network.encoder_points[0], k=policy_cfg.network.knn_k)
+                 if cfg.architecture == "e3flow" else None)
         self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment,
                                      in_memory=cfg.in_memory, sample_noise=True, point_graph=graph)
         self.policy = E3FlowPolicy(policy_cfg)

@@ -29,10 +29,11 @@ class BasicBlock(nn.Module):
 class ResNet18(nn.Module):
     """Image (B, 3, H, W) in [-1, 1] -> spatial tokens (B, (H/32)*(W/32), dim) and a pooled vector (B, dim).
 
-    ``width`` is the first stage's channel count (64 in the standard ResNet-18); stages double it.
+    ``width`` is the first stage's channel count (64 in the standard ResNet-18); stages double it. ``heads=False``
+    builds the trunk alone, for :meth:`features` (DP's encoder pools it with a spatial softmax, model/baselines.py).
     """
 
-    def __init__(self, dim: int = 128, width: int = 64):
+    def __init__(self, dim: int = 128, width: int = 64, heads: bool = True):
         super().__init__()
         widths = [width, 2 * width, 4 * width, 8 * width]
         self.stem = nn.Sequential(nn.Conv2d(3, width, 7, 2, 3, bias=False), _norm(width), nn.ReLU(),
@@ -42,10 +43,14 @@ class ResNet18(nn.Module):
             blocks += [BasicBlock(c_in, c, 1 if i == 0 else 2), BasicBlock(c, c, 1)]
             c_in = c
         self.blocks = nn.Sequential(*blocks)
-        self.tokens = nn.Linear(widths[-1], dim)
-        self.pooled = nn.Linear(widths[-1], dim)
+        if heads:
+            self.tokens = nn.Linear(widths[-1], dim)
+            self.pooled = nn.Linear(widths[-1], dim)
+
+    def features(self, image: torch.Tensor) -> torch.Tensor:
+        """Image (B, 3, H, W) -> the last stage's map (B, 8 * width, ceil(H/32), ceil(W/32)): 3x3 for 84x84 or 76x76."""
+        return self.blocks(self.stem(image))
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        f = self.blocks(self.stem(image))  # (B, C, 3, 3) for 84x84
-        f = f.flatten(2).transpose(1, 2)
+        f = self.features(image).flatten(2).transpose(1, 2)
         return self.tokens(f), self.pooled(f.mean(1))

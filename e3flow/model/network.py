@@ -4,6 +4,11 @@
     cond = net.encode(point_cloud, image, eef_pos, eef_rot, gripper, center)   # once per action chunk
     prepared = net.prepare(cond)                                                # once per action chunk
     v = net.denoise(x, t, prepared=prepared)                                    # every flow / diffusion step
+    v10 = net.predict(x10, t, prepared)                                         # the same on (B, T, 10) actions
+
+``make_network(cfg)`` builds the network ``cfg.architecture`` names: this one ("e3flow") or a baseline ("dp",
+"dp3", model/baselines.py). All three offer encode / prepare / predict, the calls E3FlowPolicy makes, and
+``.image`` (the wrist-image encoder, None where the network does not read the wrist image).
 
 Shapes (To = n_obs_steps, T = horizon, n = (lmax+1)^2): point_cloud (B, To, N, 3|6), image (B, To, 3, H, W) in
 [-1, 1] or None, eef_pos (B, To, 3), eef_rot (B, To, 3, 3), gripper (B, To, 2), center (B, 3); cond
@@ -20,10 +25,11 @@ import torch
 from torch import nn
 
 from e3flow.errors import DictConfig
+from e3flow.model.baselines import DP3Network, DPNetwork
 from e3flow.model.fusion import FUSION_MODES, Fusion
 from e3flow.model.image_encoder import ResNet18
 from e3flow.model.point_encoder import PointCloudEncoder
-from e3flow.model.proprio import ACTION_CHANNELS, PROPRIO_CHANNELS, proprio_to_irreps
+from e3flow.model.proprio import ACTION_CHANNELS, PROPRIO_CHANNELS, action_to_irreps, irreps_to_action, proprio_to_irreps
 from e3flow.model.unet import UNET_NORMS, SphericalTemporalUNet
 
 #: NetworkConfig.preset(name): overrides of the defaults
@@ -34,12 +40,43 @@ PRESETS = {
     "cpu": dict(encoder_channels=(8, 16, 16, 32, 32), encoder_points=(256, 128, 64, 32, 16),
                 visual_dim=32, radial_basis=32, image_width=16, image_dim=32, unet_down_dims=(32, 64), time_dim=32),
 }
+#: the networks NetworkConfig.architecture names
+ARCHITECTURES = ("e3flow", "dp", "dp3")
+#: DP (Chi et al.), sizes of its image configuration: ResNet-18 (width 64) per camera, 32 spatial-softmax keypoints
+#: -> 64 features, ConditionalUnet1D (256, 512, 1024), kernel 5, diffusion-step embedding 128. cpu: matched to
+#: E3Flow's cpu preset (encoder 0.99 M, U-Net 1.25 M): measured with OMP_NUM_THREADS=1, see docs/policy.md
+DP_PRESETS = {
+    "paper": dict(architecture="dp", image_width=64, image_dim=64, spatial_keypoints=32,
+                  unet_down_dims=(256, 512, 1024), unet_kernel=5, time_dim=128),
+    "cpu": dict(architecture="dp", image_width=12, image_dim=64, spatial_keypoints=32,
+                unet_down_dims=(64, 128), unet_kernel=5, time_dim=32),
+}
+#: DP3 (Ze et al.), sizes of its dp3.yaml: point MLP 64-128-256 -> 64, state MLP 64-64, ConditionalUnet1D
+#: (512, 1024, 2048), diffusion-step embedding 128; xyz only (its default: colour did not help in its ablation).
+#: cpu: the encoder is already small (0.06 M), so the U-Net carries the parameter budget
+DP3_PRESETS = {
+    "paper": dict(architecture="dp3", point_mlp=(64, 128, 256), point_dim=64, state_dim=64,
+                  unet_down_dims=(512, 1024, 2048), unet_kernel=5, time_dim=128),
+    "cpu": dict(architecture="dp3", point_mlp=(64, 128, 256), point_dim=64, state_dim=64,
+                unet_down_dims=(80, 160), unet_kernel=5, time_dim=32),
+}
+#: NetworkConfig.preset(name, architecture): overrides of the defaults (every architecture has the same names)
+ARCHITECTURE_PRESETS = {"e3flow": PRESETS, "dp": DP_PRESETS, "dp3": DP3_PRESETS}
+assert all(sorted(p) == sorted(PRESETS) for p in ARCHITECTURE_PRESETS.values())
 
 
 @dataclass
 class NetworkConfig(DictConfig):
-    """Sizes of the E3Flow network. Variants (fusion, widths) are values here, never code copies."""
+    """Sizes of the E3Flow network. Variants (fusion, widths, the baselines) are values here, never code copies.
 
+    The baselines ("dp", "dp3") read n_obs_steps, unet_down_dims (the CNN U-Net's channels), unet_kernel,
+    time_dim and n_times, DP also image_width, image_dim (its per-camera feature), spatial_keypoints, head_image,
+    DP3 also point_mlp, point_dim, state_dim, point_colour; the other fields are E3Flow's alone.
+    """
+
+    architecture: str = "e3flow"
+    """The network (ARCHITECTURES): "e3flow" (equivariant, this module), "dp" (Diffusion Policy: ResNet-18 image
+    encoders + CNN U-Net), "dp3" (3D Diffusion Policy: PointNet-style cloud encoder + CNN U-Net); model/baselines.py."""
     lmax: int = 2
     """Highest spherical-harmonic degree of every feature."""
     n_obs_steps: int = 2
@@ -74,11 +111,27 @@ class NetworkConfig(DictConfig):
     """Width of the time embedding."""
     n_times: int = 1
     """Time inputs of the denoiser: 1 (flow / diffusion), 2 (MeanFlow-style (r, t))."""
+    spatial_keypoints: int = 32
+    """DP: keypoints of the spatial-softmax pooling of each camera's ResNet map (robomimic's num_kp)."""
+    head_image: bool = True
+    """DP: also encode the head camera's colour image (observation 'head_image'), as DP's two-camera setting;
+    False: the wrist image alone."""
+    point_mlp: tuple[int, ...] = (64, 128, 256)
+    """DP3: widths of the per-point MLP (Linear, LayerNorm, ReLU each) before max pooling."""
+    point_dim: int = 64
+    """DP3: width of the pooled cloud feature after its projection (DP3's encoder_output_dim)."""
+    state_dim: int = 64
+    """DP3: width of the proprioception MLP (DP3's state_mlp_size)."""
+    point_colour: bool = False
+    """DP3: read xyz + colour (6 columns) instead of xyz alone (DP3's use_pc_color; its default is False)."""
 
     def __post_init__(self):
         self.encoder_channels = tuple(self.encoder_channels)
         self.encoder_points = tuple(self.encoder_points)
         self.unet_down_dims = tuple(self.unet_down_dims)
+        self.point_mlp = tuple(self.point_mlp)
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"NetworkConfig.architecture must be one of {ARCHITECTURES}, got {self.architecture!r}")
         if self.fusion not in FUSION_MODES:
             raise ValueError(f"NetworkConfig.fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
         if self.unet_norm not in UNET_NORMS:
@@ -89,11 +142,23 @@ class NetworkConfig(DictConfig):
             raise ValueError("NetworkConfig.lmax must be >= 1: positions and rotations are l=1 features")
 
     @classmethod
-    def preset(cls, name: str, **overrides) -> "NetworkConfig":
-        """'paper': the predecessor's sizes; 'cpu': small enough for tests and training on 2 CPU cores."""
-        if name not in PRESETS:
-            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
-        return cls(**{**PRESETS[name], **overrides})
+    def preset(cls, name: str, architecture: str = "e3flow", **overrides) -> "NetworkConfig":
+        """'paper': the predecessor's (or the baseline paper's) sizes; 'cpu': small enough for tests and training on
+        2 CPU cores, the baselines' at about E3Flow's cpu budget (ARCHITECTURE_PRESETS)."""
+        if architecture not in ARCHITECTURE_PRESETS:
+            raise ValueError(f"NetworkConfig.architecture must be one of {ARCHITECTURES}, got {architecture!r}")
+        presets = ARCHITECTURE_PRESETS[architecture]
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        return cls(**{**presets[name], "architecture": architecture, **overrides})
+
+
+def make_network(cfg: NetworkConfig) -> nn.Module:
+    """The network ``cfg.architecture`` names: E3FlowNetwork, DPNetwork or DP3Network."""
+    builders = {"e3flow": E3FlowNetwork, "dp": DPNetwork, "dp3": DP3Network}
+    if cfg.architecture not in builders:
+        raise ValueError(f"NetworkConfig.architecture must be one of {ARCHITECTURES}, got {cfg.architecture!r}")
+    return builders[cfg.architecture](cfg)
 
 
 class E3FlowNetwork(nn.Module):
@@ -108,10 +173,11 @@ class E3FlowNetwork(nn.Module):
         self.unet = SphericalTemporalUNet(cfg.lmax, ACTION_CHANNELS, self.cond_channels, cfg.unet_down_dims,
                                           cfg.unet_kernel, cfg.time_dim, cfg.n_times, norm=cfg.unet_norm)
 
-    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None) -> torch.Tensor:
+    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, **extra) -> torch.Tensor:
         """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + 4)). See module docstring.
 
         point_graph (B, To, G) or None: the first encoder level's graph of each cloud (PointCloudEncoder.forward).
+        ``extra``: inputs other networks read (DP's head_image), ignored here.
         """
         B, To = point_cloud.shape[:2]
         if To != self.cfg.n_obs_steps:
@@ -137,3 +203,8 @@ class E3FlowNetwork(nn.Module):
                 prepared: list[torch.Tensor] | None = None) -> torch.Tensor:
         """x (B, T, n, 3), t (B, n_times) in [0, 1], cond (B, n, C_cond) or prepare(cond) -> (B, T, n, 3)."""
         return self.unet(x, t, cond, prepared)
+
+    def predict(self, x: torch.Tensor, t: torch.Tensor, prepared: list[torch.Tensor]) -> torch.Tensor:
+        """x (B, T, 10) normalised actions, t (B, n_times), prepared = prepare(cond) -> (B, T, 10): :meth:`denoise`
+        on the actions' irreps (proprio.action_to_irreps), back to 10-D."""
+        return irreps_to_action(self.denoise(action_to_irreps(x, self.cfg.lmax), t, prepared=prepared))
