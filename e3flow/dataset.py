@@ -91,6 +91,7 @@ class DemoDataset(torch.utils.data.Dataset):
             self.in_memory = self.fits_in_memory(f, self.names) if in_memory is None else in_memory
             demos = [self._load(f, name) for name in self.names]  # every array checked once, kept if in_memory
         self.lengths = [len(demo["action"]) for demo in demos]
+        self.head_image = all("head_image" in demo for demo in demos)  # samples carry it where every demo has it
         self.graphs = None if point_graph is None else [self._graphs(demo, point_graph) for demo in demos]
         self.demos = demos if self.in_memory else None
         self.index = [(d, t) for d, T in enumerate(self.lengths) for t in range(-(n_obs_steps - 1), T - n_obs_steps + 1)]
@@ -136,6 +137,11 @@ class DemoDataset(torch.utils.data.Dataset):
             if len(out[key]) != len(out["action"]):
                 raise ValueError(f"{self.path}: data/{name}/obs/{key} has {len(out[key])} steps, actions have "
                                  f"{len(out['action'])}")
+        if _file_key("head_image") in g:  # optional: the head camera (T, H, W, 3) uint8, which DP reads
+            out["head_image"] = g[_file_key("head_image")][:]
+            if len(out["head_image"]) != len(out["action"]):
+                raise ValueError(f"{self.path}: data/{name}/obs/head_image has {len(out['head_image'])} steps, "
+                                 f"actions have {len(out['action'])}")
         for key, arr in out.items():  # once, at loading: a NaN in a demo would poison every step trained on it
             if arr.dtype.kind == "f" and not np.isfinite(arr).all():
                 step = int(np.nonzero(~np.isfinite(arr).reshape(len(arr), -1).all(1))[0][0])
@@ -193,6 +199,9 @@ class DemoDataset(torch.utils.data.Dataset):
             sample["noise"] = rng.standard_normal(sample["action"].shape, dtype=np.float32)  # x0 (T, 10)
             sample["noise_times"] = rng.random(3, dtype=np.float32)  # the method's uniforms (generative.py)
         sample["robot0_eye_in_hand_image"] = np.ascontiguousarray(image.transpose(0, 3, 1, 2))
+        if self.head_image:  # (To, 3, H, W) in [0, 1], not augmented
+            head = self._window(d, "head_image", t, To).astype(np.float32) / 255.0
+            sample["head_image"] = np.ascontiguousarray(head.transpose(0, 3, 1, 2))
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
 
     def _augment(self, s: dict, image: np.ndarray, rng: np.random.Generator):

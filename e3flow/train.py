@@ -117,7 +117,9 @@ class TrainConfig(DictConfig):
     valid_windows: int = 32
     """Windows of the held-out demos (a fixed, evenly spaced subset; fixed noise) of the open-loop validation."""
     augment: bool = True
-    """Rotation augmentation about the gripper and a random crop of the wrist image."""
+    """Rotation augmentation about the gripper and a random crop of the wrist image (E3Flow). The baselines get
+    their papers' augmentation from the same pipeline: DP the wrist-image random crop alone (a rotated cloud and
+    actions under unrotated images would contradict its labels), DP3 none (it reads no wrist image)."""
     max_steps: int | None = None
     """Stop after this many optimizer steps (tests, smoke runs); None: run all epochs."""
     max_minutes: float | None = None
@@ -305,7 +307,8 @@ class Trainer:
         graph = (functools.partial(first_level_graph, m=policy_cfg.network.encoder_points[0], k=policy_cfg.network.knn_k)
                  if cfg.architecture == "e3flow" else None)
         self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment,
-                                     in_memory=cfg.in_memory, sample_noise=True, point_graph=graph)
+                                     in_memory=cfg.in_memory, sample_noise=True, point_graph=graph,
+                                     **({} if cfg.architecture == "e3flow" else {"max_yaw_deg": 0.0}))  # see augment
         self.policy = E3FlowPolicy(policy_cfg)
         self.policy.normalizer.fit(**self.train_set.normalizer_stats())
         self.policy.to(self.device)  # before the optimizer and the EMA copy: their state is made on the device

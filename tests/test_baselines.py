@@ -2,10 +2,13 @@
 
 import json
 
+import h5py
+import numpy as np
 import pytest
 import torch
 
 from e3flow import E3FlowConfig, E3FlowPolicy
+from e3flow.dataset import DemoDataset
 from e3flow.model.baselines import DP3Network, DPNetwork
 from e3flow.model.network import ARCHITECTURES, E3FlowNetwork, NetworkConfig, make_network
 from e3flow.model.proprio import action_to_irreps, irreps_to_action
@@ -152,3 +155,28 @@ def test_trainer_trains_and_checkpoints_dp3(tmp_path):
     policy = E3FlowPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "last")
     assert isinstance(policy.network, DP3Network) and policy.config.method == "ddim"
     assert policy.predict_action(observation(N=1024))["action"].shape == (2, 8, 10)
+
+
+def add_head_images(path):
+    """A head camera (T, 84, 84, 3) uint8 beside each demo's wrist image (the layout the wrist image has)."""
+    with h5py.File(path, "a") as f:
+        for name, g in f["data"].items():
+            T = len(g["actions"])
+            g.create_dataset("obs/head_image", data=np.random.default_rng(0).integers(0, 255, (T, 84, 84, 3), dtype=np.uint8))
+    return path
+
+
+def test_dp_trains_on_files_with_head_images_and_gets_the_crop_without_the_rotation(tmp_path):
+    torch.set_num_threads(1)
+    plain = make_file(tmp_path / "plain.hdf5")
+    assert "head_image" not in DemoDataset(plain)[0]  # the key is loaded only where the file has it
+    data = add_head_images(make_file(tmp_path / "d.hdf5"))
+    sample = DemoDataset(data)[0]
+    assert sample["head_image"].shape == (2, 3, 84, 84) and 0 <= sample["head_image"].min() <= sample["head_image"].max() <= 1
+    trainer = Trainer(TrainConfig(data=str(data), out=str(tmp_path / "run"), architecture="dp", method="ddpm",
+                                  batch_size=8, lr=1e-3, warmup_steps=1, max_steps=2, checkpoint_every=1))
+    assert trainer.train_set.augment and trainer.train_set.max_yaw == 0  # DP's paper: random crop only
+    assert Trainer(TrainConfig(data=str(data), out=str(tmp_path / "e3"))).train_set.max_yaw > 0
+    trainer.train()
+    policy = E3FlowPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "last")
+    assert isinstance(policy.network, DPNetwork)
