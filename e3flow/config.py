@@ -27,6 +27,9 @@ class E3FlowConfig(DictConfig):
     """Generative method: 'rectified_flow', 'ddpm', 'ddim' (the SDP baseline), 'meanflow', 'alphaflow' (one-step)."""
     num_inference_steps: int | None = None
     """Sampling steps; None picks the method's default (RF 10, DDPM 100, DDIM 10, MeanFlow/alpha-Flow 1)."""
+    prediction: str = "sample"
+    """Rectified flow's network output: 'sample' (the clean action chunk; the velocity follows) or 'velocity'
+    (generative.RectifiedFlow). The other methods predict what their papers do (DDPM/DDIM the noise)."""
     num_train_timesteps: int = 100
     """Diffusion steps of the DDPM/DDIM noise schedule (squared cosine)."""
     meanflow_ratio: float = 0.25
@@ -47,6 +50,8 @@ class E3FlowConfig(DictConfig):
             self.network = NetworkConfig.from_dict(self.network)
         if self.method not in METHODS:
             raise ValueError(f"E3FlowConfig.method must be one of {METHODS}, got {self.method!r}")
+        if self.prediction not in ("sample", "velocity"):
+            raise ValueError(f"E3FlowConfig.prediction must be 'sample' or 'velocity', got {self.prediction!r}")
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
             raise ValueError("E3FlowConfig.n_obs_steps and n_action_steps must be >= 1")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:

@@ -27,23 +27,34 @@ def _expand(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
 
 
 class RectifiedFlow:
-    """x_t = (1 - t) x0 + t a, target velocity a - x0; Euler steps from t = 0 to 1."""
+    """x_t = (1 - t) x0 + t a, velocity a - x0; Euler steps from t = 0 to 1.
+
+    ``prediction`` is what the network outputs: "sample", the clean chunk a_hat, whose velocity is
+    (a_hat - x_t) / (1 - t) (trained on |a_hat - a|^2; the last Euler step lands on a_hat), or "velocity", a - x0
+    itself. Same path and ODE; "sample" spares the network re-creating the noise x0, which dominates a - x0
+    (docs/training.md: U-Net on 8 fixed windows, 1,000 steps, 7.7 mm -> 0.7 mm sampled position error).
+    """
 
     n_times = 1
+    PREDICTIONS = ("sample", "velocity")
 
-    def __init__(self, steps: int):
-        self.steps = steps
+    def __init__(self, steps: int, prediction: str = "sample"):
+        if prediction not in self.PREDICTIONS:
+            raise ValueError(f"rectified flow prediction must be one of {self.PREDICTIONS}, got {prediction!r}")
+        self.steps, self.prediction = steps, prediction
 
     def loss(self, model: Model, a: torch.Tensor, x0: torch.Tensor, u: torch.Tensor | None = None) -> torch.Tensor:
         t = _uniforms(u, a)[:, 0]
         xt = (1 - _expand(t, a)) * x0 + _expand(t, a) * a
-        return (model(xt, t[:, None]) - (a - x0)).pow(2).mean()
+        target = a if self.prediction == "sample" else a - x0
+        return (model(xt, t[:, None]) - target).pow(2).mean()
 
     def sample(self, model: Model, x0: torch.Tensor, step_noise=None) -> torch.Tensor:
         x, dt = x0, 1.0 / self.steps
         for i in range(self.steps):
             t = torch.full((x.shape[0], 1), i * dt, device=x.device, dtype=x.dtype)
-            x = x + dt * model(x, t)
+            out = model(x, t)
+            x = x + dt * ((out - x) / (1 - i * dt) if self.prediction == "sample" else out)
         return x
 
 
@@ -144,7 +155,7 @@ class MeanFlow:
 def make_method(cfg) -> RectifiedFlow | Diffusion | MeanFlow:
     """The generative method named by ``cfg.method`` (an E3FlowConfig)."""
     if cfg.method == "rectified_flow":
-        return RectifiedFlow(cfg.steps)
+        return RectifiedFlow(cfg.steps, cfg.prediction)
     if cfg.method in ("ddpm", "ddim"):
         return Diffusion(cfg.num_train_timesteps, cfg.steps, deterministic=cfg.method == "ddim")
     if cfg.method == "meanflow":

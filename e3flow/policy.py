@@ -35,14 +35,17 @@ from e3flow.model.network import make_network
 class Normalizer(nn.Module):
     """SE(3)-compatible normalisation, fitted from data and saved with the policy; identity until fitted.
 
-    Positions (cloud, eef of every step, actions) are centred on the latest eef position and divided by ONE
-    isotropic scale; rotation columns are left alone; colour, gripper qpos, action gripper and image get a
-    per-channel affine map to [-1, 1].
+    Positions (cloud, eef of every step, actions) are centred on the latest eef position; the cloud and the eef
+    are divided by one isotropic scale (``pos_scale``: every action and eef offset inside the unit ball), the
+    action positions by their own (``action_pos_scale``: unit per-axis RMS, so that the chunk is not small beside
+    the unit noise of the generative method; scalars, so rotations still commute); rotation columns are left
+    alone; colour, gripper qpos, action gripper and image get a per-channel affine map to [-1, 1].
     """
 
     def __init__(self):
         super().__init__()
         self.register_buffer("pos_scale", torch.ones(()))
+        self.register_buffer("action_pos_scale", torch.ones(()))
         for name, dim in (("colour", 3), ("gripper", 2), ("action_gripper", 1), ("image", 3)):
             self.register_buffer(f"{name}_offset", torch.zeros(dim))
             self.register_buffer(f"{name}_scale", torch.ones(dim))
@@ -56,6 +59,8 @@ class Normalizer(nn.Module):
         dist = torch.cat([(action[..., :3] - center[:, None]).norm(dim=-1).flatten(),
                           (eef_pos - center[:, None]).norm(dim=-1).flatten()])
         self.pos_scale.copy_(dist.max().clamp(min=1e-3))  # actions and proprio land in the unit ball
+        offset = action[..., :3] - center[:, None]
+        self.action_pos_scale.copy_(offset.square().mean().sqrt().clamp(min=1e-3))  # unit per-axis RMS
 
         def minmax(name, x):
             lo, hi = x.amin(0), x.amax(0)
@@ -96,11 +101,11 @@ class Normalizer(nn.Module):
         return out, center
 
     def action(self, action: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
-        pos = (action[..., :3] - center[:, None]) / self.pos_scale
+        pos = (action[..., :3] - center[:, None]) / self.action_pos_scale
         return torch.cat([pos, action[..., 3:9], self._affine("action_gripper", action[..., 9:])], -1)
 
     def unnormalize_action(self, x: torch.Tensor, center: torch.Tensor) -> torch.Tensor:
-        pos = x[..., :3] * self.pos_scale + center[:, None]
+        pos = x[..., :3] * self.action_pos_scale + center[:, None]
         return torch.cat([pos, gram_schmidt(x[..., 3:9]), self._affine("action_gripper", x[..., 9:], inverse=True)], -1)
 
 
