@@ -20,6 +20,7 @@ from typing import Callable
 
 import torch
 
+from apps import compare
 from apps.doctor import run_doctor
 from apps.job import JOB_LR, run_job
 from apps.overfit import run_overfit, task_of_file
@@ -163,6 +164,12 @@ def _job(args: argparse.Namespace) -> int:
             max_eval_steps=args.max_eval_steps, train_steps=args.train_steps, valid_episodes=args.valid_episodes,
             lr=args.lr)
     return 0
+
+
+@command("compare", "tasks x methods x demos x seeds, each cell trained and evaluated at each tilt -> "
+                    "OUT/table.md + results.json (resumes cell by cell)", compare.add_arguments)
+def _compare(args: argparse.Namespace) -> int:
+    return compare.run_from_args(args)
 
 
 def _overfit_arguments(p: argparse.ArgumentParser) -> None:
