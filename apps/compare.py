@@ -713,8 +713,9 @@ def run_compare(spec: Spec, collect_only: bool = False, table_only: bool = False
                 run_cell(spec, cell, data[cell.task.slug])
                 write_results(spec, cells, data)
     results = write_results(spec, cells, data)
-    print(f"compare: {spec.out / 'table.md'}: {sum(r['status'] == 'done' for r in results['cells'])} of "
-          f"{len(results['cells'])} cell evaluations done", flush=True)
+    count = {s: sum(r["status"] == s for r in results["cells"]) for s in ("done", "skipped", "failed", "pending")}
+    print(f"compare: {spec.out / 'table.md'}: of {len(results['cells'])} cell evaluations "
+          + ", ".join(f"{v} {k}" for k, v in count.items() if v), flush=True)
     return results
 
 
