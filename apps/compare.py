@@ -276,6 +276,9 @@ def prepare_data(spec: Spec, task: Task) -> Path:
             return path
     n = demos_to_collect(need)
     data = spec.out / "data" / f"{task.name}_{n}demos.hdf5"
+    if spec.shard[1] > 1:  # the shards of a job array would race for the same file
+        raise UserError(f"--shard {spec.shard[0]}/{spec.shard[1]}: no {task.name} demo file with {need} training demos "
+                        f"under {spec.out / 'data'}; collect it first (the same command with --collect-only)")
     data.parent.mkdir(parents=True, exist_ok=True)
     print(f"compare: collecting {n} {task.name} demos ({need} for training, {valid_count(n)} held out) -> {data}",
           flush=True)
@@ -389,8 +392,11 @@ def evaluate_cell(spec: Spec, cell: Cell, tilt: float, folder: Path) -> dict:
     with h5py.File(cell.task.mimicgen_file, "r") as f:
         env_args = json.loads(f["data"].attrs["env_args"])
     policy = E3FlowPolicy.from_pretrained(checkpoint).eval()
-    s = evaluate_robosuite(policy, env_args, spec.episodes, tuple(env_args.get("cameras", ["agentview"])),
-                           spec.max_eval_steps or 400, seed0=EVAL_SEED)
+    try:
+        s = evaluate_robosuite(policy, env_args, spec.episodes, tuple(env_args.get("cameras", ["agentview"])),
+                               spec.max_eval_steps or 400, seed0=EVAL_SEED)
+    except Exception as e:  # robosuite's own errors (e.g. an env class MimicGen's packages would register)
+        raise UserError(f"robosuite evaluation of {env_args.get('env_name')}: {type(e).__name__}: {e}") from e
     wins = sum(bool(e["success"]) for e in s["episodes_detail"])
     summary = {"env_id": env_args.get("env_name"), "tilt_deg": 0.0, **s,
                "success_ci95": wilson_interval(wins, s["episodes"]), "latency_ms_per_chunk": None, "stages": None}

@@ -38,7 +38,8 @@ def test_method_table_maps_to_train_config_values(tmp_path):
     s = spec(tmp_path, train_steps=None, train_minutes=30.0)
     data = tmp_path / "d.hdf5"
     cfg = {m: compare.train_config(s, compare.Cell(s.tasks[0], m, 10, 2), data) for m in compare.METHODS}
-    assert (cfg["e3flow"].architecture, cfg["e3flow"].method, cfg["e3flow"].fusion) == ("e3flow", "rectified_flow", "fem")
+    assert (cfg["e3flow"].architecture, cfg["e3flow"].method, cfg["e3flow"].fusion) == \
+        ("e3flow", "rectified_flow", "fem")
     assert (cfg["sdp"].architecture, cfg["sdp"].method, cfg["sdp"].fusion) == ("e3flow", "ddpm", "fem")
     assert (cfg["sdp_ddim"].architecture, cfg["sdp_ddim"].method) == ("e3flow", "ddim")
     assert (cfg["e3flow_pcd"].method, cfg["e3flow_pcd"].fusion) == ("rectified_flow", "none")
@@ -67,6 +68,12 @@ def test_bad_input_is_one_clear_error(argv, message, tmp_path):
     args = build_parser().parse_args(["compare", *argv, "--out", str(tmp_path)])
     with pytest.raises(UserError, match=message):
         compare.spec_from_args(args)
+
+
+def test_a_shard_does_not_collect(tmp_path, monkeypatch):
+    monkeypatch.setattr(compare.subprocess, "run", lambda *a, **k: pytest.fail("a shard collected"))
+    with pytest.raises(UserError, match="--collect-only"):
+        compare.run_compare(spec(tmp_path / "cmp", shard=(1, 4)))
 
 
 def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, storing_toys_file, monkeypatch):
