@@ -3,7 +3,9 @@ the last ``n_obs_steps`` observations it is fed.
 
 A recorded observation (the twin, the real rig, a demonstration file) holds ``point_cloud`` (N, 6),
 ``robot0_eye_in_hand_image`` (84, 84, 3) uint8, ``robot0_eef_pos`` (3,), ``robot0_eef_quat`` (4,) xyzw and
-``robot0_gripper_qpos`` (2,); the policy takes the same keys as float tensors, the image (3, 84, 84) in [0, 1].
+``robot0_gripper_qpos`` (2,), and beside them ``head_image`` (84, 84, 3) uint8, the head camera's colour image
+(OPTIONAL_KEYS: recorded by the twin, the rig and collect, read only by a policy that uses it, DP); the policy
+takes the same keys as float tensors, the images (3, 84, 84) in [0, 1].
 """
 
 from __future__ import annotations
@@ -13,13 +15,15 @@ from collections import deque
 import torch
 
 OBS_KEYS = ("point_cloud", "robot0_eye_in_hand_image", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+#: recorded where the source has them, never required of a demo file (MimicGen's have no such key)
+OPTIONAL_KEYS = ("head_image",)
+#: uint8 (H, W, 3) when recorded, float (3, H, W) in [0, 1] for the policy
+IMAGE_KEYS = ("robot0_eye_in_hand_image", "head_image")
 
 
 def to_policy_obs(obs: dict) -> dict:
-    """Recorded observation (1, *) -> the policy's per-step observation (1, *): image float (1, 3, 84, 84) in [0, 1]."""
-    out = {k: v.float() for k, v in obs.items() if k != "robot0_eye_in_hand_image"}
-    out["robot0_eye_in_hand_image"] = obs["robot0_eye_in_hand_image"].permute(0, 3, 1, 2).float() / 255.0
-    return out
+    """Recorded observation (1, *) -> the policy's per-step observation (1, *): images float (1, 3, 84, 84) in [0, 1]."""
+    return {k: v.permute(0, 3, 1, 2).float() / 255.0 if k in IMAGE_KEYS else v.float() for k, v in obs.items()}
 
 
 class ObservationHistory:

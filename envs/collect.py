@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from contract.observation import OBS_KEYS  # the policy's observation keys are the file's obs datasets
+from contract.observation import IMAGE_KEYS, OBS_KEYS, OPTIONAL_KEYS  # the policy's keys are the file's obs datasets
 from e3flow.errors import UserError, add_debug_argument, run_main
 from e3flow.files import atomic_write
 from envs import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id (importing envs registers them)
@@ -42,8 +42,8 @@ from envs.tasks import TASKS_REVISION
 from envs.twin import CONTROL_FREQ, HEAD_EYE, HEAD_K, HEAD_SIZE, HEAD_TARGET, SIM_FREQ
 
 #: raised whenever what a file holds changes (2: the head cloud without the robot, cropped in the table's frame,
-#: with 32 table points)
-FORMAT_VERSION = 2
+#: with 32 table points; 3: the head camera's colour image obs/head_image beside them)
+FORMAT_VERSION = 3
 MAX_ATTEMPTS_PER_DEMO = 20
 
 
@@ -141,10 +141,10 @@ def atomic_savez(path: Path, **arrays) -> None:
 def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
     """Run the expert from ``seed``; save the episode under parts_dir. Returns (seed, success, steps)."""
     seed, parts_dir = job
-    frames = {k: [] for k in OBS_KEYS}
+    frames = {k: [] for k in (*OBS_KEYS, *OPTIONAL_KEYS)}
 
     def record(obs, action):
-        for k in OBS_KEYS:
+        for k in frames:
             frames[k].append(obs[k][0].numpy())
 
     success, actions = run_expert(_ENV, seed, on_step=record)
@@ -184,8 +184,8 @@ def _finished(parts: Path) -> dict[int, bool]:
 
 
 def write_dataset(out: Path, episodes: list[tuple[dict, Path]], attempts: int, meta: dict) -> None:
-    """Assemble episodes [(demo attrs, .npz with actions and OBS_KEYS)] into OUT (temporary file, then rename);
-    shared with the MimicGen converter."""
+    """Assemble episodes [(demo attrs, .npz with actions, OBS_KEYS and any OPTIONAL_KEYS)] into OUT (temporary
+    file, then rename); shared with the MimicGen converter."""
 
     def write(tmp: str) -> None:
         with h5py.File(tmp, "w") as f:
@@ -199,8 +199,8 @@ def write_dataset(out: Path, episodes: list[tuple[dict, Path]], attempts: int, m
                         g.attrs[k] = v
                     g.attrs["num_samples"] = len(z["actions"])
                     g.create_dataset("actions", data=z["actions"].astype(np.float32))
-                    for k in OBS_KEYS:
-                        arr = z[k].astype(np.uint8 if k == "robot0_eye_in_hand_image" else np.float32)
+                    for k in (*OBS_KEYS, *(k for k in OPTIONAL_KEYS if k in z.files)):
+                        arr = z[k].astype(np.uint8 if k in IMAGE_KEYS else np.float32)
                         g.create_dataset(f"obs/{k}", data=arr, compression="lzf", chunks=True)
                     total += len(z["actions"])
                 names.append(f"demo_{i}")

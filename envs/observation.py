@@ -140,6 +140,7 @@ def policy_observation(head_rgb, head_depth_mm, K, cam_to_world, hand_rgb, tcp_p
         "point_cloud": build_point_cloud(head_rgb, head_depth_mm, K, cam_to_world, workspace, drop=drop,
                                          table_pose=table_pose),
         "robot0_eye_in_hand_image": hand_image(hand_rgb),
+        "head_image": hand_image(head_rgb),  # DP's head camera: the same centre square, resized to 84
         "robot0_eef_pos": tcp_pose[:3, 3].astype(np.float32),
         "robot0_eef_quat": matrix_to_quat_xyzw(tcp_pose[:3, :3]).astype(np.float32),
         "robot0_gripper_qpos": np.asarray(gripper_qpos, dtype=np.float32),

@@ -24,7 +24,7 @@ SEED = 2  # seeds 2 and 3 are expert successes in collect's one-thread workers (
 # contact-rich episodes are chaotic (the thread count alone can flip one), so the asserts do not rely on it
 OBS = {"point_cloud": ((1024, 6), np.float32), "robot0_eye_in_hand_image": ((84, 84, 3), np.uint8),
        "robot0_eef_pos": ((3,), np.float32), "robot0_eef_quat": ((4,), np.float32),
-       "robot0_gripper_qpos": ((2,), np.float32)}
+       "robot0_gripper_qpos": ((2,), np.float32), "head_image": ((84, 84, 3), np.uint8)}
 MARKER = [-1.0, -1.0]  # finger openings no episode records: planted in a saved part, found in the output if reused
 
 

@@ -23,7 +23,8 @@ def test_make_without_arguments_gives_the_policy_observation(env):
     assert shapes == {"point_cloud": ((1, 1024, 6), torch.float32),
                       "robot0_eye_in_hand_image": ((1, 84, 84, 3), torch.uint8),
                       "robot0_eef_pos": ((1, 3), torch.float32), "robot0_eef_quat": ((1, 4), torch.float32),
-                      "robot0_gripper_qpos": ((1, 2), torch.float32)}
+                      "robot0_gripper_qpos": ((1, 2), torch.float32),
+                      "head_image": ((1, 84, 84, 3), torch.uint8)}
     cloud = obs["point_cloud"][0].numpy()
     assert cloud[:-N_TABLE, 2].min() >= 0.004 - 1e-6  # the scene: cropped above the table top
     assert np.abs(cloud[-N_TABLE:, 2]).max() <= TABLE_BAND + 1e-6  # ... and a few points of the table's plane
@@ -32,6 +33,8 @@ def test_make_without_arguments_gives_the_policy_observation(env):
     red = (cloud[:, 3] > cloud[:, 4] + 0.3) & (cloud[:, 3] > cloud[:, 5] + 0.3)
     assert blue.sum() > 20 and red.sum() > 5  # the slope and the red block are in view
     assert obs["robot0_eye_in_hand_image"].float().std() > 5
+    head = obs["head_image"][0].numpy().astype(int)
+    assert ((head[..., 2] > head[..., 0] + 50) & (head[..., 2] > head[..., 1] + 20)).sum() > 50  # the blue slope
     np.testing.assert_allclose(obs["robot0_gripper_qpos"][0].numpy(), [0.035, 0.035], atol=1e-3)
 
 
