@@ -143,9 +143,10 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _job_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="stack_blocks")
-    # as measured (README, "Learning"): 50 demos (5.5 min to collect), 45 min of training, 20 evaluation
-    # episodes in 2 processes (3 min): about 55 min on a 2-core machine
+    # StoringToys: one pick and place into a wide bowl, the shortest demos (collected in 2.5 min), the task on
+    # which a trained policy first succeeded (README, "Learning"); 45 min of training, 20 evaluation episodes in
+    # 2 processes (2.3 min): about 52 min on a 2-core machine
+    p.add_argument("--task", default="storing_toys")
     p.add_argument("--demos", type=int, default=50)
     p.add_argument("--train-minutes", type=float, default=45.0)
     p.add_argument("--episodes", type=int, default=20)
