@@ -83,7 +83,7 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
     results = compare.run_compare(spec(out))
     rows = {(r["method"], r["tilt_deg"]): r for r in results["rows"]}
     assert set(rows) == {(m, t) for m in ("e3flow", "dp3", "dp") for t in (0.0, 10.0)}
-    for method in ("e3flow", "dp3"):
+    for method in ("e3flow", "dp3", "dp"):  # the collected file has the head camera image DP reads
         folder = out / "runs" / "storing_toys" / method / "1demos_seed0"
         trained = json.loads((folder / "trained.json").read_text())
         assert trained["step"] == 2 and trained["train_demos"] == 1 and trained["max_steps"] == 2
@@ -94,9 +94,6 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
             assert row["status"] == "done" and row["episodes"] == 1 and row["train_steps"] == 2
             assert row["success_ci95"] == summary["success_ci95"]  # the interval is the summary's
             assert row["latency_ms_per_chunk"] == summary["latency_ms_per_chunk"] and row["stages"] == summary["stages"]
-    for tilt in (0.0, 10.0):  # the collected file has no head camera image: DP is skipped, the rest runs
-        assert rows[("dp", tilt)]["status"] == "skipped" and rows[("dp", tilt)]["reason"] == compare.DP_NO_HEAD_IMAGE
-    assert not (out / "runs" / "storing_toys" / "dp" / "1demos_seed0" / "trained.json").exists()
     table = (out / "table.md").read_text()
     assert "2 optimizer steps" in table and "NOT equal compute" in table and "context, not a target" in table
     assert "| storing_toys | e3flow | 1 | 10 | 0/1 |" in table or "| storing_toys | e3flow | 1 | 10 | 1/1 |" in table
@@ -118,6 +115,20 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
         (f / f"eval_tilt{t:g}" / "summary.json").read_text()))
     compare.run_compare(spec(out, episodes=2, methods=["e3flow"]))
     assert calls == [("e3flow", 0.0), ("e3flow", 10.0)]
+
+
+def test_dp_on_a_file_without_the_head_image_is_skipped(tmp_path, storing_toys_file):
+    out = tmp_path / "cmp"
+    (out / "data").mkdir(parents=True)
+    old = out / "data" / storing_toys_file.name
+    shutil.copy(storing_toys_file, old)
+    with h5py.File(old, "a") as f:  # as collected before format version 3
+        for name in f["data"]:
+            del f["data"][name]["obs"]["head_image"]
+    rows = compare.run_compare(spec(out, methods=["dp"]))["rows"]
+    assert [(r["tilt_deg"], r["status"], r["reason"]) for r in rows] == \
+        [(t, "skipped", compare.DP_NO_HEAD_IMAGE) for t in (0.0, 10.0)]
+    assert not (out / "runs" / "storing_toys" / "dp" / "1demos_seed0" / "trained.json").exists()
 
 
 def write_cell(out: Path, method: str, demos: int, seed: int, tilt: float, wins: int, n: int, ci, step=100):
