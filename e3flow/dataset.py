@@ -76,8 +76,9 @@ class DemoDataset(torch.utils.data.Dataset):
     def __init__(self, path: str | Path, horizon: int = 16, n_obs_steps: int = 2, n_demos: int | None = None,
                  seed: int = 0, split: str = "train", augment: bool = False, max_yaw_deg: float = 90.0,
                  crop: int = 76, in_memory: bool | None = None, sample_noise: bool = False,
-                 point_graph: Callable[[torch.Tensor], torch.Tensor] | None = None):
+                 point_graph: Callable[[torch.Tensor], torch.Tensor] | None = None, head_image: bool = False):
         self.path, self.horizon, self.n_obs_steps = Path(path), horizon, n_obs_steps
+        self.want_head_image = head_image  # read and served only for a policy that uses it (DP)
         self.augment, self.max_yaw, self.crop = augment, math.radians(max_yaw_deg), crop
         self.seed, self.epoch, self.sample_noise = seed, 0, sample_noise
         self._file, self._file_pid = None, None  # the lazily opened file of the process that reads (not in_memory)
@@ -91,7 +92,7 @@ class DemoDataset(torch.utils.data.Dataset):
             self.in_memory = self.fits_in_memory(f, self.names) if in_memory is None else in_memory
             demos = [self._load(f, name) for name in self.names]  # every array checked once, kept if in_memory
         self.lengths = [len(demo["action"]) for demo in demos]
-        self.head_image = all("head_image" in demo for demo in demos)  # samples carry it where every demo has it
+        self.head_image = head_image and all("head_image" in demo for demo in demos)  # where every demo has it
         self.graphs = None if point_graph is None else [self._graphs(demo, point_graph) for demo in demos]
         self.demos = demos if self.in_memory else None
         self.index = [(d, t) for d, T in enumerate(self.lengths) for t in range(-(n_obs_steps - 1), T - n_obs_steps + 1)]
@@ -137,7 +138,7 @@ class DemoDataset(torch.utils.data.Dataset):
             if len(out[key]) != len(out["action"]):
                 raise ValueError(f"{self.path}: data/{name}/obs/{key} has {len(out[key])} steps, actions have "
                                  f"{len(out['action'])}")
-        if _file_key("head_image") in g:  # optional: the head camera (T, H, W, 3) uint8, which DP reads
+        if self.want_head_image and _file_key("head_image") in g:  # optional: the head camera (T, H, W, 3) uint8
             out["head_image"] = g[_file_key("head_image")][:]
             if len(out["head_image"]) != len(out["action"]):
                 raise ValueError(f"{self.path}: data/{name}/obs/head_image has {len(out['head_image'])} steps, "

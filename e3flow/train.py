@@ -302,12 +302,15 @@ class Trainer:
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
         policy_cfg = E3FlowConfig.preset(cfg.preset, architecture=cfg.architecture, method=cfg.method, fusion=cfg.fusion)
+        # the datasets load and serve the head camera's image only for a policy that reads it (DP)
+        self.reads_head_image = policy_cfg.network.architecture == "dp" and policy_cfg.network.head_image
         # the first encoder level's graph, once per frame at loading instead of in every step (DemoDataset); E3Flow's
         # point encoder alone reads it
         graph = (functools.partial(first_level_graph, m=policy_cfg.network.encoder_points[0], k=policy_cfg.network.knn_k)
                  if cfg.architecture == "e3flow" else None)
         self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment,
                                      in_memory=cfg.in_memory, sample_noise=True, point_graph=graph,
+                                     head_image=self.reads_head_image,
                                      **({} if cfg.architecture == "e3flow" else {"max_yaw_deg": 0.0}))  # see augment
         self.policy = E3FlowPolicy(policy_cfg)
         self.policy.normalizer.fit(**self.train_set.normalizer_stats())
@@ -406,7 +409,8 @@ class Trainer:
     def _valid_batch(self) -> tuple[dict, torch.Tensor] | None:
         """``valid_windows`` evenly spaced windows of the held-out demos, one batch, and their fixed initial noise."""
         cfg = self.cfg
-        held_out = DemoDataset(cfg.data, split="valid", augment=False, in_memory=cfg.in_memory)
+        held_out = DemoDataset(cfg.data, split="valid", augment=False, in_memory=cfg.in_memory,
+                               head_image=self.reads_head_image)
         if not len(held_out):
             print(f"{cfg.data}: no held-out demos (mask/valid): no open-loop validation errors")
             return None

@@ -169,14 +169,17 @@ def add_head_images(path):
 def test_dp_trains_on_files_with_head_images_and_gets_the_crop_without_the_rotation(tmp_path):
     torch.set_num_threads(1)
     plain = make_file(tmp_path / "plain.hdf5")
-    assert "head_image" not in DemoDataset(plain)[0]  # the key is loaded only where the file has it
+    assert "head_image" not in DemoDataset(plain, head_image=True)[0]  # the key is loaded only where the file has it
     data = add_head_images(make_file(tmp_path / "d.hdf5"))
-    sample = DemoDataset(data)[0]
+    assert "head_image" not in DemoDataset(data)[0]  # ... and only for a policy that reads it
+    sample = DemoDataset(data, head_image=True)[0]
     assert sample["head_image"].shape == (2, 3, 84, 84) and 0 <= sample["head_image"].min() <= sample["head_image"].max() <= 1
     trainer = Trainer(TrainConfig(data=str(data), out=str(tmp_path / "run"), architecture="dp", method="ddpm",
                                   batch_size=8, lr=1e-3, warmup_steps=1, max_steps=2, checkpoint_every=1))
     assert trainer.train_set.augment and trainer.train_set.max_yaw == 0  # DP's paper: random crop only
-    assert Trainer(TrainConfig(data=str(data), out=str(tmp_path / "e3"))).train_set.max_yaw > 0
+    assert trainer.train_set.head_image
+    e3 = Trainer(TrainConfig(data=str(data), out=str(tmp_path / "e3"))).train_set
+    assert e3.max_yaw > 0 and not e3.head_image  # E3Flow never reads the head image: not loaded for it
     trainer.train()
     policy = E3FlowPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "last")
     assert isinstance(policy.network, DPNetwork)
