@@ -22,7 +22,7 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import JOB_LR, run_job
+from apps.job import JOB_LR, JOB_OBS_STEPS, run_job
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
 from e3flow.dataset import read_hdf5
@@ -157,13 +157,15 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--valid-episodes", type=int, default=0,
                    help="twin episodes from the validation seeds that select checkpoints/best (0: use the last)")
     p.add_argument("--lr", type=float, default=JOB_LR, help="peak learning rate (default: %(default)s)")
+    p.add_argument("--n-obs-steps", type=int, default=JOB_OBS_STEPS,
+                   help="observation steps To the policy reads (default: %(default)s)")
 
 
 @command("job", "the default end-to-end job: collect demos -> train -> evaluate -> report.md", _job_arguments)
 def _job(args: argparse.Namespace) -> int:
     run_job(args.task, args.demos, args.train_minutes, args.episodes, Path(args.out), args.workers,
             max_eval_steps=args.max_eval_steps, train_steps=args.train_steps, valid_episodes=args.valid_episodes,
-            lr=args.lr)
+            lr=args.lr, n_obs_steps=args.n_obs_steps)
     return 0
 
 

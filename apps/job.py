@@ -30,6 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the job's peak learning rate: with its schedule over the time budget (TrainConfig docs), measured on 8 fixed
 #: windows of a StackBlocks file (docs/training.md); 1e-4 leaves a 30-minute run far from fitted
 JOB_LR = 3e-3
+#: observation steps the job's policy reads (TrainConfig.n_obs_steps)
+JOB_OBS_STEPS = 2
 #: epochs between the twin validations that select checkpoints/best (when valid_episodes > 0)
 VALID_EVERY = 2
 
@@ -55,7 +57,7 @@ def loss_curve(log: Path, png: Path) -> None:
 
 def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Path, workers: int = 2,
             preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None,
-            valid_episodes: int = 0, lr: float = JOB_LR) -> dict:
+            valid_episodes: int = 0, lr: float = JOB_LR, n_obs_steps: int = JOB_OBS_STEPS) -> dict:
     """``valid_episodes`` > 0: every VALID_EVERY epochs and at the end of training, that many twin episodes from
     VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last."""
     out.mkdir(parents=True, exist_ok=True)
@@ -77,7 +79,8 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
     validate = functools.partial(evaluate, env_id=TASK_ENVS[task], episodes=valid_episodes, record=0,
                                  seed=VALID_SEED, max_steps=max_eval_steps) if valid_episodes else None
     cfg = TrainConfig(task=task, data=str(data), out=str(run), preset=preset, epochs=10_000, batch_size=16, lr=lr,
-                      warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes, max_steps=train_steps,
+                      n_obs_steps=n_obs_steps, warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes,
+                      max_steps=train_steps,
                       eval_every=VALID_EVERY if valid_episodes else 0, eval_episodes=max(1, valid_episodes))
     trained = Trainer(cfg, evaluate=validate).train()
     timings["train_s"] = round(time.monotonic() - t0, 1)

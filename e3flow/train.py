@@ -82,6 +82,9 @@ class TrainConfig(DictConfig):
     """Generative method of the policy (E3FlowConfig.method)."""
     fusion: str = "fem"
     """Image fusion of the policy (E3FlowConfig.fusion)."""
+    n_obs_steps: int = 2
+    """Observation steps To the policy reads (E3FlowConfig.n_obs_steps): the point encoder's cost is per step, so
+    To = 1 trains ~1.6x faster on a CPU (docs/training.md)."""
     n_demos: int | None = None
     """A seeded subset of the training demos (None: all)."""
     epochs: int = 100
@@ -139,7 +142,7 @@ class TrainConfig(DictConfig):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"TrainConfig.{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         bounds = {"epochs": 1, "batch_size": 1, "checkpoint_every": 1, "eval_episodes": 1, "n_demos": 1,
-                  "max_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0, "valid_every": 0,
+                  "max_steps": 1, "n_obs_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0, "valid_every": 0,
                   "valid_windows": 1}  # None: not set
         for name, low in bounds.items():
             if getattr(self, name) is not None and getattr(self, name) < low:
@@ -301,15 +304,17 @@ class Trainer:
         torch.manual_seed(cfg.seed)
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
-        policy_cfg = E3FlowConfig.preset(cfg.preset, architecture=cfg.architecture, method=cfg.method, fusion=cfg.fusion)
+        policy_cfg = E3FlowConfig.preset(cfg.preset, architecture=cfg.architecture, method=cfg.method, fusion=cfg.fusion,
+                                         n_obs_steps=cfg.n_obs_steps)
+        self.windows = dict(horizon=policy_cfg.horizon, n_obs_steps=policy_cfg.n_obs_steps)  # the datasets' windows
         # the datasets load and serve the head camera's image only for a policy that reads it (DP)
         self.reads_head_image = policy_cfg.network.architecture == "dp" and policy_cfg.network.head_image
         # the first encoder level's graph, once per frame at loading instead of in every step (DemoDataset); E3Flow's
         # point encoder alone reads it
         graph = (functools.partial(first_level_graph, m=policy_cfg.network.encoder_points[0], k=policy_cfg.network.knn_k)
                  if cfg.architecture == "e3flow" else None)
-        self.train_set = DemoDataset(cfg.data, n_demos=cfg.n_demos, seed=cfg.seed, split="train", augment=cfg.augment,
-                                     in_memory=cfg.in_memory, sample_noise=True, point_graph=graph,
+        self.train_set = DemoDataset(cfg.data, **self.windows, n_demos=cfg.n_demos, seed=cfg.seed, split="train",
+                                     augment=cfg.augment, in_memory=cfg.in_memory, sample_noise=True, point_graph=graph,
                                      head_image=self.reads_head_image,
                                      **({} if cfg.architecture == "e3flow" else {"max_yaw_deg": 0.0}))  # see augment
         self.policy = E3FlowPolicy(policy_cfg)
@@ -409,7 +414,7 @@ class Trainer:
     def _valid_batch(self) -> tuple[dict, torch.Tensor] | None:
         """``valid_windows`` evenly spaced windows of the held-out demos, one batch, and their fixed initial noise."""
         cfg = self.cfg
-        held_out = DemoDataset(cfg.data, split="valid", augment=False, in_memory=cfg.in_memory,
+        held_out = DemoDataset(cfg.data, **self.windows, split="valid", augment=False, in_memory=cfg.in_memory,
                                head_image=self.reads_head_image)
         if not len(held_out):
             print(f"{cfg.data}: no held-out demos (mask/valid): no open-loop validation errors")
