@@ -8,8 +8,8 @@ interrupted run continues from there when re-run with the same arguments, and OU
 complete (written to a temporary file, then renamed). An existing OUT is never replaced without ``--overwrite``;
 ``OUT.lock`` (the pid of the run) stops a second run on the same OUT.
 
-Layout: ``data`` attrs env_args (JSON), total, num_attempts; ``data/demo_i`` attrs seed, num_samples;
-``data/demo_i/actions`` (T, 10) float32; ``data/demo_i/obs/{point_cloud (T, 1024, 6) float32,
+Layout (written by e3flow/demo_file.py): ``data`` attrs env_args (JSON), total, num_attempts; ``data/demo_i``
+attrs seed, num_samples; ``data/demo_i/actions`` (T, 10) float32; ``data/demo_i/obs/{point_cloud (T, 1024, 6) float32,
 robot0_eye_in_hand_image (T, 84, 84, 3) uint8, robot0_eef_pos (T, 3), robot0_eef_quat (T, 4),
 robot0_gripper_qpos (T, 2)}``; ``mask/train``, ``mask/valid`` (names of demos).
 """
@@ -17,25 +17,23 @@ robot0_gripper_qpos (T, 2)}``; ``mask/train``, ``mask/valid`` (names of demos).
 from __future__ import annotations
 
 import argparse
-import contextlib
 import itertools
 import json
 import multiprocessing as mp
-import os
 import shutil
 import sys
 from pathlib import Path
 
 import gymnasium as gym
-import h5py
 import mani_skill
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from contract.observation import IMAGE_KEYS, OBS_KEYS, OPTIONAL_KEYS  # the policy's keys are the file's obs datasets
+from contract.observation import OBS_KEYS, OPTIONAL_KEYS  # the policy's keys are the file's obs datasets
+# the one demonstration-file writer (re-exported: envs/mimicgen.py and the tests import it from here)
+from e3flow.demo_file import atomic_savez, check_output_path, output_lock, write_dataset  # noqa: F401
 from e3flow.errors import UserError, add_debug_argument, run_main
-from e3flow.files import atomic_write
 from envs import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id (importing envs registers them)
 from envs.experts import EXPERTS, run_expert
 from envs.tasks import TASKS_REVISION
@@ -61,57 +59,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def check_output_path(path: Path) -> None:
-    """Fail before any work when the output cannot be written."""
-    if path.is_dir():
-        raise UserError(f"--out {path}: is a folder; name the .hdf5 file to write")
-    parent = path.resolve().parent
-    if parent.exists() and not parent.is_dir():
-        raise UserError(f"--out {path}: cannot create folder {parent}: a file is in the way")
-    if not parent.exists():
-        try:
-            parent.mkdir(parents=True)
-        except OSError as e:
-            raise UserError(f"--out {path}: cannot create folder {parent}: {e.strerror}")
-    if not os.access(parent, os.W_OK):
-        raise UserError(f"--out {path}: folder {parent} is not writable")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    return True
-
-
-@contextlib.contextmanager
-def output_lock(out: Path):
-    """OUT.lock holds the pid of the run writing OUT and its parts: a second run on the same OUT stops; a lock
-    left by a process that is gone (killed) is taken over."""
-    lock = out.with_name(out.name + ".lock")
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            break
-        except FileExistsError:
-            text = lock.read_text().strip() if lock.exists() else ""
-            if text.isdigit() and _pid_alive(int(text)):
-                raise UserError(f"{lock}: another run (pid {text}) is writing {out}; wait for it to finish, or "
-                                f"remove the lock if pid {text} is no collect run")
-            lock.unlink(missing_ok=True)  # stale
-    else:
-        raise UserError(f"{lock}: another run keeps taking the lock on {out}")
-    with os.fdopen(fd, "w") as f:
-        f.write(str(os.getpid()))
-    try:
-        yield
-    finally:
-        lock.unlink(missing_ok=True)
-
-
 def env_args(task: str, tilt_deg: float) -> dict:
     """What a reader needs to rebuild the environment (robomimic's ``env_args``)."""
     return {"env_name": TASKS[task], "task": task, "type": "maniskill_piper_twin", "format_version": FORMAT_VERSION,
@@ -132,10 +79,6 @@ def _init_worker(env_id: str, tilt_deg: float) -> None:
     global _ENV
     torch.set_num_threads(1)
     _ENV = gym.make(env_id, tilt_deg=tilt_deg)
-
-
-def atomic_savez(path: Path, **arrays) -> None:
-    atomic_write(path, lambda f: np.savez(f, **arrays), suffix=".tmp.npz")
 
 
 def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
@@ -181,36 +124,6 @@ def _finished(parts: Path) -> dict[int, bool]:
         with np.load(f) as z:
             done[int(f.stem.split("_")[1])] = bool(z["success"])
     return done
-
-
-def write_dataset(out: Path, episodes: list[tuple[dict, Path]], attempts: int, meta: dict) -> None:
-    """Assemble episodes [(demo attrs, .npz with actions, OBS_KEYS and any OPTIONAL_KEYS)] into OUT (temporary
-    file, then rename); shared with the MimicGen converter."""
-
-    def write(tmp: str) -> None:
-        with h5py.File(tmp, "w") as f:
-            data = f.create_group("data")
-            total = 0
-            names = []
-            for i, (attrs, part) in enumerate(episodes):
-                with np.load(part) as z:
-                    g = data.create_group(f"demo_{i}")
-                    for k, v in attrs.items():
-                        g.attrs[k] = v
-                    g.attrs["num_samples"] = len(z["actions"])
-                    g.create_dataset("actions", data=z["actions"].astype(np.float32))
-                    for k in (*OBS_KEYS, *(k for k in OPTIONAL_KEYS if k in z.files)):
-                        arr = z[k].astype(np.uint8 if k in IMAGE_KEYS else np.float32)
-                        g.create_dataset(f"obs/{k}", data=arr, compression="lzf", chunks=True)
-                    total += len(z["actions"])
-                names.append(f"demo_{i}")
-            data.attrs["env_args"] = json.dumps(meta)
-            data.attrs["total"], data.attrs["num_attempts"] = total, attempts
-            n_valid = max(1, round(0.1 * len(names))) if len(names) > 1 else 0
-            f.create_dataset("mask/train", data=np.array(names[: len(names) - n_valid], dtype="S"))
-            f.create_dataset("mask/valid", data=np.array(names[len(names) - n_valid:], dtype="S"))
-
-    atomic_write(out, write)
 
 
 def collect(args) -> dict:
