@@ -85,8 +85,11 @@ class DeployLoop:
     the policy's world frame to the robot base frame (identity on the real rig)."""
 
     def __init__(self, policy, backend, observe, clock=None, safety: SafetyLayer | None = None,
-                 n_obs_steps: int = 2, base_from_world=None, is_success=None, park_qpos=READY_QPOS):
+                 n_obs_steps: int = 2, base_from_world=None, is_success=None, park_qpos=READY_QPOS, recorder=None):
+        """``recorder`` (deploy/record.py's RolloutRecorder, optional) is told each chunk and each executed step:
+        ``on_chunk(step, obs, chunk (Ta, 10), ik_status [Ta])``, ``on_step(step, q_cmd (6,), measured ArmState)``."""
         self.policy, self.backend, self.observe = policy, backend, observe
+        self.recorder = recorder
         self.clock = clock or WallClock()
         self.ik = PiperIK()
         # feedback counts as stale after 50 ms, or after 1.5 feedback periods of a backend that reports slower
@@ -124,6 +127,8 @@ class DeployLoop:
             for _ in range(TICKS_PER_STEP):
                 self._tick(q_wp, float(finger))
             result.steps += 1
+            if self.recorder is not None:
+                self.recorder.on_step(result.steps, self.q_cmd, self.measured)
             if result.steps >= max_steps or self.is_success():
                 return
 
@@ -174,11 +179,14 @@ class DeployLoop:
             self._start()
             history = ObservationHistory(self.n_obs_steps)
             while result.steps < max_steps and not self.is_success():
-                history.push(self.observe())
+                obs = self.observe()
+                history.push(obs)
                 chunk = self._chunk(history, result)
                 # the twin's rule too: exact, else the nearest reachable pose within 3 cm / 20 deg, else hold
                 ik = self.ik.solve_nearest(self._to_base(chunk), self.q_cmd)
                 result.chunks += 1
+                if self.recorder is not None:
+                    self.recorder.on_chunk(result.steps, obs, chunk, list(ik.status))
                 # The arm held its last target while the policy and the IK ran; on a wall clock that took time, so
                 # the smoother restarts at rest there (in sim time nothing passed and the motion simply continues).
                 if self.clock.now() - self._t_next > TICK:
@@ -189,6 +197,8 @@ class DeployLoop:
                     result.refused_chunks.append((result.steps, ik.message))
                     self._hold()
                     result.steps += 1
+                    if self.recorder is not None:
+                        self.recorder.on_step(result.steps, self.q_cmd, self.measured)
                     continue
                 result.projected_poses += [result.steps + k for k, st in enumerate(ik.status) if st == "projected"]
                 result.held_poses += [result.steps + k for k, st in enumerate(ik.status) if st == "held"]

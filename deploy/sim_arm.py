@@ -7,6 +7,15 @@ moves its joints towards the targets at the firmware's 3 rad/s cap, and reports 
     arm = SimulatedPiper("piper_dry_run", q0)    # then C_PiperInterface_V2 on the same virtual channel
     ...
     arm.frames        # the latest decoded command frames, for tests: (can_id, dict)
+
+Leader mode (a leader/follower pair, ``MasterSlaveConfig(0xFA, ...)`` on the real leader): ``SimulatedLeader``
+plays a scripted joint trajectory and sends what the real leader sends, control frames only, at 200 Hz: mode 0x151
+(CAN command, joint moves), joints 0x155-0x157, gripper 0x159; a ``SimulatedPiper(..., enabled=True)`` on the same
+channel is the follower, which moves to those targets and reports feedback (a PC on the bus reads both).
+
+    follower = SimulatedPiper("rig", q0, enabled=True)
+    leader = SimulatedLeader("rig", times, q, opening)   # (N,) s, (N, 6) rad, (N,) m total; played back and forth
+    leader.sent       # (time.time(), q (6,) rad as sent, opening m) of every frame set, for tests
 """
 
 from __future__ import annotations
@@ -29,12 +38,14 @@ GRIPPER_SPEED = 0.1  # m/s of total opening
 
 
 class SimulatedPiper:
-    def __init__(self, channel: str, q0, opening_m: float = 0.07, rate_hz: float = 200.0):
+    def __init__(self, channel: str, q0, opening_m: float = 0.07, rate_hz: float = 200.0, enabled: bool = False):
+        """``enabled``: motors on from the start (a follower of a leader/follower pair, powered by its own
+        controller; the leader's 0x151 frames put it in CAN command mode)."""
         self.q = np.asarray(q0, float).copy()
         self.q_target = self.q.copy()
         self.opening = float(opening_m)  # total finger opening, m
         self.opening_target = self.opening
-        self.enabled = np.zeros(6, bool)
+        self.enabled = np.full(6, bool(enabled))
         self.mode: dict | None = None
         self.frames: deque[tuple[int, dict]] = deque(maxlen=10_000)  # the latest decoded commands (4 per tick)
         self.dt = 1.0 / rate_hz
@@ -88,6 +99,61 @@ class SimulatedPiper:
         while not self._stop.is_set():
             while (msg := self.bus.recv(timeout=0)) is not None:
                 self._handle(msg)
+            self._step()
+            next_t += self.dt
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.bus.shutdown()
+
+
+class SimulatedLeader:
+    """The leader arm of a leader/follower pair, moved along a scripted trajectory: ``times`` (N,) s increasing,
+    ``q`` (N, 6) rad, ``opening`` (N,) total gripper opening in m, linearly interpolated and played forwards, then
+    backwards, and so on (no jump at the ends), from construction. It sends control frames only, as the real
+    leader does: 0x151, then 0x155-0x157 and 0x159 every tick; it never answers and reports no feedback."""
+
+    def __init__(self, channel: str, times, q, opening, rate_hz: float = 200.0):
+        self.times = np.asarray(times, float)
+        self.q, self.opening = np.asarray(q, float), np.asarray(opening, float)
+        if self.q.shape != (len(self.times), 6) or self.opening.shape != self.times.shape or len(self.times) < 2:
+            raise ValueError(f"leader trajectory: times (N,), q (N, 6), opening (N,) with N >= 2, got "
+                             f"{self.times.shape}, {self.q.shape}, {self.opening.shape}")
+        self.sent: deque[tuple[float, np.ndarray, float]] = deque(maxlen=100_000)  # (time, q rad, opening m)
+        self.dt = 1.0 / rate_hz
+        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False)
+        self.t0 = time.time()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="simulated-leader")
+        self._thread.start()
+
+    def position(self, t: float) -> tuple[np.ndarray, float]:
+        """The leader's joints (6,) rad and total opening (m) at wall time t (s), before quantisation."""
+        span = self.times[-1] - self.times[0]
+        phase = (t - self.t0) % (2 * span)
+        s = self.times[0] + (phase if phase <= span else 2 * span - phase)
+        q = np.array([np.interp(s, self.times, self.q[:, j]) for j in range(6)])
+        return q, float(np.interp(s, self.times, self.opening))
+
+    def _send(self, cid: int, data: bytes) -> None:
+        self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+
+    def _step(self) -> None:
+        t = time.time()
+        q, opening = self.position(t)
+        mdeg = [round(math.degrees(x) * 1000) for x in q]
+        um = round(opening * 1e6)
+        self._send(MOTION_CTRL_2, bytes([0x01, 0x01, 100, 0x00, 0, 0, 0, 0]))  # CAN command mode, joint moves
+        for k, cid in enumerate(JOINT_CTRL):
+            self._send(cid, struct.pack(">ii", mdeg[2 * k], mdeg[2 * k + 1]))
+        self._send(GRIPPER_CTRL, struct.pack(">iHBB", um, 1000, 0x01, 0))
+        self.sent.append((t, np.radians(np.asarray(mdeg, float) / 1000.0), um / 1e6))
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
             self._step()
             next_t += self.dt
             time.sleep(max(0.0, next_t - time.monotonic()))
