@@ -1,0 +1,301 @@
+"""deploy/record.py on python-can's virtual bus: a simulated leader replays a scripted expert's joints, a simulated
+follower reports feedback, piper_sdk reads both, the twin renders the cameras; the operator's keys are scripted.
+Also deploy/run_piper.py --record, a SIGINT to a recording subprocess, and e3flow training on a recorded file."""
+
+import argparse
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import pytest
+
+import envs  # noqa: F401
+from contract.actions import matrix_to_action
+from deploy import record
+from deploy.record import PairReader, QueueKeys, Recorder, StreamKeys, TwinCameras, Track
+from deploy.sim_arm import JOINT_CTRL, SimulatedLeader, SimulatedPiper
+from e3flow.demo_file import EpisodeParts
+from e3flow.errors import run_main
+from robots.piper.kinematics import PiperIK
+
+ROOT = Path(__file__).resolve().parents[1]
+OFFSET = np.array([0.08, 0, 0, 0, 0, 0])  # rad: the follower sits this far from the leader (its tcp ~2.5 cm away)
+
+
+class OffsetFollower(SimulatedPiper):
+    """The follower, holding joint1 OFFSET away from the leader's command, logging (time, q, opening) as it
+    reports them (what the recorder must have read)."""
+
+    def __init__(self, *a, **kw):
+        self.log = []
+        super().__init__(*a, **kw)
+
+    def _handle(self, msg):
+        super()._handle(msg)
+        if msg.arbitration_id == JOINT_CTRL[0]:
+            self.q_target[:2] += OFFSET[:2]
+
+    def _step(self):
+        super()._step()
+        self.log.append((time.time(), self.q.copy(), self.opening))
+
+
+def at(log_t, values, t):
+    """values (N, D) logged at log_t (N,), linearly interpolated at times t (T,) -> (T, D)."""
+    values = np.asarray(values, float).reshape(len(log_t), -1)
+    return np.stack([np.interp(t, log_t, values[:, j]) for j in range(values.shape[1])], -1)
+
+
+@pytest.fixture(scope="module")
+def leader_path():
+    """A demo-like leader motion: the StackBlocks expert's joint targets and finger commands (seed 0)."""
+    times, q, opening = record.expert_leader_trajectory("stack_blocks", 0)
+    assert len(times) > 50 and np.ptp(q, axis=0).max() > 0.3  # it moves (a reach and a grasp), not a twitch
+    return times, q, opening
+
+
+def script_keys(keys, plan):
+    """Press keys in a thread: plan = [(seconds to wait first, key), ...]."""
+
+    def run():
+        for wait, key in plan:
+            time.sleep(wait)
+            keys.press(key)
+
+    threading.Thread(target=run, daemon=True).start()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, leader_path):
+    """Three episodes through the recorder: kept as a success (3 s), kept as a failure (2 s, started and stopped with
+    Space and Enter, the pedal's keys), discarded; then quit. -> (file, follower, leader)."""
+    out = tmp_path_factory.mktemp("record") / "real_stack_blocks.hdf5"
+    channel = "record_test_pair"
+    times, q, opening = leader_path
+    follower = OffsetFollower(channel, q[0] + OFFSET, opening[0], enabled=True)
+    leader = SimulatedLeader(channel, times, q, opening)
+    reader = PairReader(channel, virtual=True)
+    env = gym.make("StackBlocks-v1")
+    try:
+        reader.connect()
+        env.reset(seed=0)
+        cameras = TwinCameras(env, reader.follower)
+        parts = EpisodeParts(out, {"test": 1})
+        keys = QueueKeys()
+        script_keys(keys, [(0.5, "s"), (3.0, "k"), (0.0, "y"), (0.3, " "), (2.0, "\n"), (0.0, "n"), (0.3, "s"),
+                           (1.0, "d"), (0.3, "q")])
+        summary = Recorder(reader, cameras, keys, parts).run()
+        args = argparse.Namespace(task="stack_blocks", dry_run=True, cameras=None, camera_latency_ms=0.0)
+        parts.write(record.env_args(args, None, cameras, reader))
+    finally:
+        for thing in (reader, leader, follower):
+            thing.close()
+        env.close()
+    assert summary == {"episodes": 2, "successful": 1, "interrupted": False}
+    return out, follower, leader
+
+
+def test_the_file_holds_the_kept_episodes_with_their_labels(recorded):
+    out, _, _ = recorded
+    assert not out.with_name(out.name + ".parts").exists()
+    with h5py.File(out) as f:
+        assert list(f["data"]) == ["demo_0", "demo_1"]  # the discarded episode is not there
+        assert [bool(f["data"][n].attrs["success"]) for n in f["data"]] == [True, False]
+        assert list(f["mask/train"][:]) == [b"demo_0"] and list(f["mask/failure"][:]) == [b"demo_1"]
+        meta = json.loads(f["data"].attrs["env_args"])
+        assert meta["real"] is False and meta["type"] == "piper_dry_run" and meta["rig_file"] is None
+        assert "interpolation" in meta["alignment"]["method"] and meta["alignment"]["rate_hz"] == 10
+        for name, seconds in (("demo_0", 3.0), ("demo_1", 2.0)):
+            g = f["data"][name]
+            T = g.attrs["num_samples"]
+            assert g["actions"].shape == (T, 10) and g["obs/point_cloud"].shape == (T, 1024, 6)
+            assert g["obs/robot0_eye_in_hand_image"].shape == (T, 84, 84, 3) and g["rig/leader_q"].shape == (T, 6)
+            # 10 Hz for the episode's length: recorded + dropped frames fill it
+            assert abs(T + g.attrs["dropped_frames"] - 10 * seconds) <= 4, (name, T, g.attrs["dropped_frames"])
+            assert T >= 5 * seconds, (name, T)
+
+
+def test_timestamps_are_monotonic_and_aligned(recorded):
+    out, _, _ = recorded
+    with h5py.File(out) as f:
+        for g in f["data"].values():
+            t = g["rig/t_camera"][:]
+            assert np.all(np.diff(t) > 0) and 0.09 <= np.median(np.diff(t)) <= 0.11
+            for arm in ("leader", "follower"):  # the CAN sample nearest to each frame: within a few 200 Hz periods
+                assert np.all(np.diff(g[f"rig/t_{arm}"][:]) > 0)
+                assert np.abs(g[f"rig/t_{arm}"][:] - t).max() <= 0.0125, arm
+
+
+def test_actions_are_the_leaders_commanded_pose(recorded):
+    """actions == FK of the joints the leader put on the bus at each frame's time (interpolated between its 200 Hz
+    frames as the recorder does; 1e-4 rad allowed for float rounding and a poll that caught a frame set half-way is
+    not seen at that size: 2e-4 m, 1e-3 of a rotation column), and its finger command."""
+    out, _, leader = recorded
+    ik = PiperIK()
+    sent_t = np.array([s[0] for s in leader.sent])
+    sent_q, sent_open = np.array([s[1] for s in leader.sent]), np.array([s[2] for s in leader.sent])
+    with h5py.File(out) as f:
+        for g in f["data"].values():
+            t, actions = g["rig/t_camera"][:], g["actions"][:]
+            q = at(sent_t, sent_q, t)
+            np.testing.assert_allclose(g["rig/leader_q"][:], q, atol=1e-4)
+            expected = matrix_to_action(ik.forward(q), at(sent_t, sent_open, t)[:, 0] / 2)
+            np.testing.assert_allclose(actions[:, :3], expected[:, :3], atol=2e-4)
+            np.testing.assert_allclose(actions[:, 3:9], expected[:, 3:9], atol=1e-3)
+            np.testing.assert_allclose(actions[:, 9], expected[:, 9], atol=1e-5)
+            assert np.ptp(actions[:, :3], axis=0).max() > 0.01  # the leader moved during the episode
+
+
+def test_observations_come_from_the_follower(recorded):
+    """eef pose and fingers are the follower's (FK of the joints it reported), 2.5 cm from the leader's command."""
+    out, follower, _ = recorded
+    ik = PiperIK()
+    log_t = np.array([s[0] for s in follower.log])
+    log_q, log_open = np.array([s[1] for s in follower.log]), np.array([s[2] for s in follower.log])
+    with h5py.File(out) as f:
+        for g in f["data"].values():
+            t = g["rig/t_camera"][:]
+            q = at(log_t, log_q, t)
+            np.testing.assert_allclose(g["rig/follower_q"][:], q, atol=2e-3)
+            np.testing.assert_allclose(g["obs/robot0_eef_pos"][:], ik.forward(q)[:, :3, 3], atol=1e-3)
+            np.testing.assert_allclose(g["obs/robot0_gripper_qpos"][:], np.repeat(at(log_t, log_open, t) / 2, 2, 1),
+                                       atol=5e-4)
+            leader_pos = g["actions"][:, :3]
+            assert np.linalg.norm(g["obs/robot0_eef_pos"][:] - leader_pos, axis=1).min() > 0.015
+
+
+def test_e3flow_trains_on_a_recorded_file(recorded, tmp_path):
+    import torch
+
+    from e3flow.train import Trainer, TrainConfig
+
+    torch.set_num_threads(1)
+    out, _, _ = recorded
+    trainer = Trainer(TrainConfig(task="stack_blocks", data=str(out), out=str(tmp_path / "run"), batch_size=2,
+                                  max_steps=2, warmup_steps=1, epochs=1, augment=False, valid_every=0))
+    trainer.train()
+    assert trainer.step == 2
+    lines = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert lines and all(np.isfinite(line["loss"]) for line in lines if "loss" in line)
+
+
+def test_track_interpolates_and_refuses_stale_samples():
+    tr = Track("arm")
+    for k in range(5):
+        tr.add(10.0 + 0.005 * k, np.full(7, float(k)))
+    v, t_near = tr.at(10.0075, wait_s=0)
+    np.testing.assert_allclose(v, 1.5)
+    assert t_near == pytest.approx(10.005)
+    assert tr.at(10.02 + record.CAN_STALE_S + 0.001, wait_s=0) is None  # the arm went silent
+    assert tr.at(9.9, wait_s=0) is None
+    tr.add(10.5, np.zeros(7))
+    assert tr.at(10.25, wait_s=0) is None  # a 0.48 s gap: neither side is near
+
+
+def test_keys_from_a_stream_and_the_pedal():
+    import io
+
+    keys = StreamKeys(io.StringIO("s\n\nK\nx\nd\nq\n"))
+    got = [keys.wait(timeout=2) for _ in range(5)]
+    assert got == ["start", "toggle", "keep", "discard", "quit"]  # "x" means nothing
+
+
+def refused(capsys, *args) -> str:
+    assert run_main(record.main, ["--task", "stack_blocks", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    return err
+
+
+def test_bad_input_is_a_one_line_error(tmp_path, capsys):
+    out = tmp_path / "a.hdf5"
+    assert "the real rig needs --cameras FILE" in refused(capsys, "--out", str(out))
+    assert f"camera file {tmp_path / 'rig.json'} does not exist" in refused(
+        capsys, "--out", str(out), "--cameras", str(tmp_path / "rig.json"))
+    out.write_bytes(b"keep me")
+    assert "exists; pass --append" in refused(capsys, "--out", str(out), "--dry-run")
+    assert out.read_bytes() == b"keep me"
+    assert "--num-demos must be >= 1, got 0" in refused(capsys, "--out", str(tmp_path / "b.hdf5"), "--dry-run",
+                                                        "--num-demos", "0")
+
+
+def test_sigint_mid_episode_leaves_a_readable_file_with_the_finished_episodes(tmp_path):
+    out = tmp_path / "real.hdf5"
+    proc = subprocess.Popen([sys.executable, "deploy/record.py", "--task", "stack_blocks", "--dry-run", "--out",
+                             str(out)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, bufsize=1)
+    lines = []
+    reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
+    reader.start()
+
+    def wait_for(text, timeout=240):
+        deadline = time.time() + timeout
+        while not any(text in line for line in lines):
+            assert time.time() < deadline and proc.poll() is None, f"no {text!r} in:\n{''.join(lines)[-3000:]}"
+            time.sleep(0.05)
+
+    def send(text):
+        proc.stdin.write(text)
+        proc.stdin.flush()
+
+    try:
+        wait_for("episodes recorded so far")
+        send("s\n")
+        wait_for("episode 0 |   1.")  # a second of recording
+        send("k\ny\n")
+        wait_for("episode 0 saved (success)")
+        send("s\n")
+        wait_for("episode 1 |")
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+        stdout = proc.stdout.read()
+        reader.join(timeout=10)
+    finally:
+        proc.kill()
+    err = "".join(lines)
+    assert proc.returncode == 130, err[-3000:]
+    assert "interrupted: episode 1 in progress discarded" in err
+    assert json.loads(stdout.strip().splitlines()[-1])["episodes"] == 1
+    assert not out.with_name(out.name + ".parts").exists() and not out.with_name(out.name + ".lock").exists()
+    with h5py.File(out) as f:
+        assert list(f["data"]) == ["demo_0"] and f["data/demo_0"].attrs["num_samples"] >= 5
+        assert f["data/demo_0/obs/point_cloud"].shape[1:] == (1024, 6)
+
+
+def test_run_piper_records_the_policys_episode_and_keeps_earlier_ones(tmp_path):
+    """--sim with the random tiny checkpoint (every chunk refused, as in tests/test_deploy.py): the episode is added
+    after the file's existing one, with its observations, chunks, refusals and executed joints."""
+    from test_deploy import tiny_checkpoint
+
+    tiny_checkpoint(tmp_path / "ckpt")
+    out = tmp_path / "rollouts.hdf5"
+    earlier = EpisodeParts(out, {"kind": "policy rollouts"})
+    T = 2
+    earlier.save({"success": True, "mode": "sim"}, actions=np.zeros((T, 10), np.float32),
+                 point_cloud=np.zeros((T, 1024, 6), np.float32),
+                 robot0_eye_in_hand_image=np.zeros((T, 84, 84, 3), np.uint8),
+                 robot0_eef_pos=np.zeros((T, 3)), robot0_eef_quat=np.tile([0, 0, 0, 1.0], (T, 1)),
+                 robot0_gripper_qpos=np.zeros((T, 2)), **{"rollout/marker": np.arange(3)})
+    earlier.write({"type": "piper_rollout"})
+    res = subprocess.run([sys.executable, "deploy/run_piper.py", "--checkpoint", str(tmp_path / "ckpt"), "--sim",
+                          "StackBlocks-v1", "--max-steps", "3", "--record", str(out)], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300)
+    summary = json.loads(res.stdout.strip().splitlines()[-1])
+    assert summary["recorded"] == 2 and summary["refused_chunks"] == summary["chunks"] == 3, res.stderr[-3000:]
+    with h5py.File(out) as f:
+        assert list(f["data/demo_0/rollout/marker"][:]) == [0, 1, 2]  # the earlier episode, unchanged
+        g = f["data/demo_1"]
+        assert g.attrs["num_samples"] == 3 and g.attrs["mode"] == "sim" and not g.attrs["success"]
+        assert g["rollout/chunks"].shape == (3, 8, 10) and g["rollout/refused"][:].all()
+        np.testing.assert_array_equal(g["actions"][:], g["rollout/chunks"][:, 0])
+        assert g["obs/point_cloud"].shape == (3, 1024, 6) and g["obs/robot0_eye_in_hand_image"].dtype == np.uint8
+        assert list(g["rollout/chunk_step"][:]) == [0, 1, 2] and list(g["rollout/step"][:]) == [1, 2, 3]
+        assert g["rollout/q_cmd"].shape == (3, 6) and np.isfinite(g["rollout/q_measured"][:]).all()
+        assert json.loads(f["data"].attrs["env_args"])["type"] == "piper_rollout"
