@@ -53,7 +53,7 @@ import numpy as np  # noqa: E402  (after the path)
 
 import envs  # noqa: E402,F401  (Vulkan driver, registrations)
 from contract.actions import matrix_to_action  # noqa: E402
-from contract.observation import OBS_KEYS, OPTIONAL_KEYS  # noqa: E402
+from contract.observation import IMAGE_KEYS, OBS_KEYS, OPTIONAL_KEYS  # noqa: E402
 from deploy.cameras import RealSenseRig, load_camera_file  # noqa: E402
 from e3flow.demo_file import EpisodeParts, check_output_path, output_lock  # noqa: E402
 from e3flow.errors import UserError, add_debug_argument, run_main  # noqa: E402
@@ -343,7 +343,8 @@ class Recorder:
             return
         self._last_line = now
         dur = now - ep.started
-        line = (f"episode {ep.index} | {dur:5.1f} s | {len(ep) / max(dur, 1e-6):4.1f} Hz | {len(ep)} frames | "
+        rate = (len(ep) - 1) / (ep.rig["t_camera"][-1] - ep.rig["t_camera"][0]) if len(ep) > 1 else 0.0
+        line = (f"episode {ep.index} | {dur:5.1f} s | {rate:4.1f} Hz | {len(ep)} frames | "
                 f"dropped {ep.dropped}")
         print(("\r" + line) if self.status.isatty() else line, end="" if self.status.isatty() else "\n",
               file=self.status, flush=True)
@@ -415,6 +416,50 @@ class Recorder:
                 self._say(f"interrupted: episode {self.episode.index} in progress discarded")
                 self.episode = None
         return {"episodes": len(self.parts.finished()), "successful": self._successful(), "interrupted": interrupted}
+
+
+# ---- the policy's own episodes (deploy/run_piper.py --record) --------------------------------------------------
+IK_STATUS = {"exact": 0, "projected": 1, "held": 2}
+
+
+class RolloutRecorder:
+    """A policy episode from DeployLoop's hooks, in the same file layout. Its samples are the policy's decisions:
+    per chunk the observation it was predicted from (obs/*, (C, *)), ``actions`` (C, 10) the chunk's first pose,
+    ``rollout/chunks`` (C, Ta, 10), ``rollout/chunk_step`` (C,) the policy step it started at, ``rollout/ik_status``
+    (C, Ta) uint8 (IK_STATUS), ``rollout/refused`` (C,) bool (every pose held: nothing executed); per executed
+    policy step ``rollout/step`` (S,), ``rollout/t`` (S,) s of the measurement, ``rollout/q_cmd``,
+    ``rollout/q_measured`` (S, 6) rad, ``rollout/finger_measured`` (S,) m."""
+
+    def __init__(self):
+        self.obs: dict[str, list] = {}
+        self.chunks, self.chunk_step, self.status = [], [], []
+        self.steps = {k: [] for k in ("step", "t", "q_cmd", "q_measured", "finger_measured")}
+
+    def on_chunk(self, step: int, obs: dict, chunk: np.ndarray, status: list[str]) -> None:
+        for k, v in obs.items():  # the policy's (1, *) floats -> the file's: images (84, 84, 3) uint8
+            v = v[0].detach().cpu()
+            arr = (v.permute(1, 2, 0) * 255).round().clamp(0, 255).byte().numpy() if k in IMAGE_KEYS else v.numpy()
+            self.obs.setdefault(k, []).append(arr)
+        self.chunks.append(np.asarray(chunk, np.float32))
+        self.chunk_step.append(step)
+        self.status.append([IK_STATUS[s] for s in status])
+
+    def on_step(self, step: int, q_cmd, measured) -> None:
+        for k, v in zip(self.steps, (step, measured.t, q_cmd, measured.q, measured.finger)):
+            self.steps[k].append(np.asarray(v, float))
+
+    def __len__(self) -> int:
+        return len(self.chunks)
+
+    def arrays(self) -> dict:
+        status, st = np.array(self.status, np.uint8), self.steps
+        return {"actions": np.stack(self.chunks)[:, 0], **{k: np.stack(v) for k, v in self.obs.items()},
+                "rollout/chunks": np.stack(self.chunks), "rollout/chunk_step": np.array(self.chunk_step),
+                "rollout/ik_status": status, "rollout/refused": (status == IK_STATUS["held"]).all(1),
+                "rollout/step": np.array(st["step"], np.int64), "rollout/t": np.array(st["t"], float),
+                "rollout/q_cmd": np.array(st["q_cmd"], float).reshape(-1, 6),
+                "rollout/q_measured": np.array(st["q_measured"], float).reshape(-1, 6),
+                "rollout/finger_measured": np.array(st["finger_measured"], float)}
 
 
 # ---- the application -------------------------------------------------------------------------------------------

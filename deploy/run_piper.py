@@ -9,6 +9,10 @@ before the motors are disabled. ``--sim`` drives the twin's joints (sim time) an
 ``--dry-run`` drives piper_sdk over python-can's virtual bus, where deploy/sim_arm.py answers like the arm
 (real time), with the twin rendering the cameras at the simulated arm's joints. The real arm needs
 ``--cameras FILE`` (RealSense serials and the head camera's extrinsic, see deploy/cameras.py).
+
+``--record FILE`` adds the episode to FILE (deploy/record.py's RolloutRecorder: per chunk the observation, the
+chunk and its IK statuses, refused chunks marked; per step the commanded and measured joints) in the layout of
+envs/collect.py, written atomically after the arm is parked; an existing FILE keeps its episodes.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ from contract.observation import to_policy_obs  # noqa: E402
 from deploy.backends import PiperSDKBackend, TwinBackend  # noqa: E402
 from deploy.cameras import RealSenseRig  # noqa: E402
 from deploy.loop import DeployLoop, SimClock, WallClock  # noqa: E402
+from deploy.record import RolloutRecorder  # noqa: E402
+from e3flow.demo_file import EpisodeParts, check_output_path, output_lock  # noqa: E402
 from e3flow.devices import DEVICE_HELP, resolve_device  # noqa: E402
 from e3flow.errors import add_debug_argument, run_main  # noqa: E402
 from e3flow.policy import E3FlowPolicy  # noqa: E402
@@ -51,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=100000, help="twin episode seed (default: %(default)s)")
     p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--yes", action="store_true", help="move the real arm without asking for confirmation first")
+    p.add_argument("--record", type=Path, metavar="FILE",
+                   help="add the episode (observations, chunks, executed joints, refused chunks) to FILE (.hdf5)")
     add_debug_argument(p)
     return p
 
@@ -86,11 +94,19 @@ def rig_observer(rig: RealSenseRig, backend):
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.record is None:
+        return run(args)
+    check_output_path(args.record)
+    with output_lock(args.record):
+        return run(args)
+
+
+def run(args) -> int:
     folder = checkpoint_folder(args.checkpoint)
     torch.set_num_threads(1)
     policy = E3FlowPolicy.from_pretrained(folder, device=resolve_device(args.device))
     n_obs = policy.config.n_obs_steps
-    arm = None
+    arm, recorder = None, None if args.record is None else RolloutRecorder()
     if args.sim:
         env = gym.make(args.sim, action_mode="joint")
         env.reset(seed=args.seed)
@@ -98,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         u = env.unwrapped
         loop = DeployLoop(policy, backend, twin_observer(env), clock=SimClock(backend), n_obs_steps=n_obs,
                           base_from_world=np.linalg.inv(u.base_pose.to_transformation_matrix()),
-                          is_success=lambda: bool(u.evaluate()["success"][0]))
+                          is_success=lambda: bool(u.evaluate()["success"][0]), recorder=recorder)
     elif args.dry_run:
         from deploy.sim_arm import SimulatedPiper  # needs python-can, of the optional hardware extra
 
@@ -107,14 +123,16 @@ def main(argv: list[str] | None = None) -> int:
         env = gym.make(args.task)
         env.reset(seed=args.seed)
         backend = PiperSDKBackend(channel, virtual=True)
-        loop = DeployLoop(policy, backend, twin_observer(env, sync_to=backend), clock=WallClock(), n_obs_steps=n_obs)
+        loop = DeployLoop(policy, backend, twin_observer(env, sync_to=backend), clock=WallClock(), n_obs_steps=n_obs,
+                          recorder=recorder)
     else:
         if args.cameras is None:
             raise SystemExit("the real arm needs --cameras FILE (serials and the head camera's extrinsic)")
         confirm_real_arm(args)
         backend = PiperSDKBackend(args.can)
         rig = RealSenseRig.from_file(args.cameras)
-        loop = DeployLoop(policy, backend, rig_observer(rig, backend), clock=WallClock(), n_obs_steps=n_obs)
+        loop = DeployLoop(policy, backend, rig_observer(rig, backend), clock=WallClock(), n_obs_steps=n_obs,
+                          recorder=recorder)
     try:
         result = loop.run(args.max_steps)
     finally:
@@ -126,12 +144,33 @@ def main(argv: list[str] | None = None) -> int:
                "inference_ms_median": float(np.median(result.inference_ms)) if result.inference_ms else None}
     if result.refused_chunks:
         summary["first_refusal"] = result.refused_chunks[0]
+    if recorder is not None:
+        summary["recorded"] = save_rollout(args, folder, recorder, summary)
     print(json.dumps(summary))
     if result.chunks and len(result.refused_chunks) == result.chunks:
         print(f"every chunk was refused ({result.chunks} of {result.chunks}): the policy's poses are out of reach, "
               f"first: {result.refused_chunks[0][1]}", file=sys.stderr)
         return 1
     return 0 if result.parked and not result.stopped_by else 1
+
+
+def save_rollout(args, folder: Path, recorder: RolloutRecorder, summary: dict) -> int:
+    """Add the episode to args.record (its earlier episodes first); returns how many the file holds."""
+    parts = EpisodeParts(args.record, {"kind": "policy rollouts"})
+    if args.record.exists():
+        parts.adopt(args.record)
+    if len(recorder):
+        attrs = {k: v for k, v in summary.items() if k in ("mode", "steps", "chunks", "refused_chunks", "success",
+                                                              "parked", "stopped_by")}
+        parts.save({**attrs, "checkpoint": str(folder), "seed": args.seed}, **recorder.arrays())
+    mode = summary["mode"]
+    meta = {"env_name": args.sim or args.task, "type": "piper_rollout", "real": mode == "piper", "mode": mode,
+            "rig_file": None if args.cameras is None or mode != "piper" else str(args.cameras.resolve()),
+            "samples": "one per chunk: obs/* the observation it was predicted from, actions its first pose; "
+                       "rollout/* the chunks, IK statuses, refusals and the executed joints (deploy/record.py)",
+            "env_kwargs": {"control_freq": 10, "robot": "piper",
+                           "action": "10-D absolute tcp pose: position, rotation column 1, column 2, finger opening (m)"}}
+    return parts.write(meta)
 
 
 def confirm_real_arm(args) -> None:

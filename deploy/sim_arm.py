@@ -15,7 +15,7 @@ channel is the follower, which moves to those targets and reports feedback (a PC
 
     follower = SimulatedPiper("rig", q0, enabled=True)
     leader = SimulatedLeader("rig", times, q, opening)   # (N,) s, (N, 6) rad, (N,) m total; played back and forth
-    leader.sent       # (time.time(), q (6,) rad as sent, opening m) of every frame set, for tests
+    leader.sent       # (t, q (6,) rad as sent, opening m) of every frame set (t: its frames' bus timestamp)
 """
 
 from __future__ import annotations
@@ -123,7 +123,8 @@ class SimulatedLeader:
                              f"{self.times.shape}, {self.q.shape}, {self.opening.shape}")
         self.sent: deque[tuple[float, np.ndarray, float]] = deque(maxlen=100_000)  # (time, q rad, opening m)
         self.dt = 1.0 / rate_hz
-        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False)
+        # one timestamp for the frames of a tick (the real leader sends them within microseconds)
+        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False, preserve_timestamps=True)
         self.t0 = time.time()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name="simulated-leader")
@@ -137,18 +138,18 @@ class SimulatedLeader:
         q = np.array([np.interp(s, self.times, self.q[:, j]) for j in range(6)])
         return q, float(np.interp(s, self.times, self.opening))
 
-    def _send(self, cid: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+    def _send(self, cid: int, data: bytes, t: float) -> None:
+        self.bus.send(can.Message(timestamp=t, arbitration_id=cid, data=data, is_extended_id=False))
 
     def _step(self) -> None:
         t = time.time()
         q, opening = self.position(t)
         mdeg = [round(math.degrees(x) * 1000) for x in q]
         um = round(opening * 1e6)
-        self._send(MOTION_CTRL_2, bytes([0x01, 0x01, 100, 0x00, 0, 0, 0, 0]))  # CAN command mode, joint moves
+        self._send(MOTION_CTRL_2, bytes([0x01, 0x01, 100, 0x00, 0, 0, 0, 0]), t)  # CAN command mode, joint moves
         for k, cid in enumerate(JOINT_CTRL):
-            self._send(cid, struct.pack(">ii", mdeg[2 * k], mdeg[2 * k + 1]))
-        self._send(GRIPPER_CTRL, struct.pack(">iHBB", um, 1000, 0x01, 0))
+            self._send(cid, struct.pack(">ii", mdeg[2 * k], mdeg[2 * k + 1]), t)
+        self._send(GRIPPER_CTRL, struct.pack(">iHBB", um, 1000, 0x01, 0), t)
         self.sent.append((t, np.radians(np.asarray(mdeg, float) / 1000.0), um / 1e6))
 
     def _run(self) -> None:
