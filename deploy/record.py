@@ -177,6 +177,7 @@ class RigCameras:
     def __init__(self, rig: RealSenseRig, latency_s: float = 0.0):
         self.rig, self.latency_s = rig, latency_s
         self.K, self.cam_to_base = rig.K, rig.cfg["head"]["cam_to_base"]
+        self.table_pose = rig.cfg.get("table_to_base")  # the calibrated table plane (None: the base's z = 0)
 
     def grab(self) -> Frame:
         rgb, depth, hand = self.rig.frames()
@@ -195,6 +196,7 @@ class TwinCameras:
         world_to_cam = np.eye(4)
         world_to_cam[:3] = params["extrinsic_cv"][0].cpu().numpy()
         self.K, self.cam_to_base = params["intrinsic_cv"][0].cpu().numpy(), np.linalg.inv(world_to_cam)
+        self.table_pose = None  # the untilted table: its top is the base's z = 0
 
     def grab(self) -> Frame:
         import torch  # the twin's tensors
@@ -324,7 +326,7 @@ class Recorder:
         obs = policy_observation(head_rgb=frame.head_rgb, head_depth_mm=frame.head_depth_mm, K=self.cameras.K,
                                  cam_to_world=self.cameras.cam_to_base, hand_rgb=frame.hand_rgb,
                                  tcp_pose=self.ik.forward(fq[:6]), gripper_qpos=np.array([fq[6], fq[6]]),
-                                 drop=frame.drop)
+                                 drop=frame.drop, table_pose=self.cameras.table_pose)
         ep = self.episode
         for k in ep.obs:
             ep.obs[k].append(obs[k])
@@ -490,7 +492,7 @@ def env_args(args, rig_cfg: dict | None, cameras, reader: PairReader) -> dict:
     return {"env_name": TASK_ENVS[args.task], "task": args.task, "format_version": FORMAT_VERSION,
             "type": "piper_dry_run" if args.dry_run else "piper_real", "real": not args.dry_run,
             "rig_file": None if args.cameras is None else str(args.cameras.resolve()),
-            "rig": None if rig_cfg is None else json.loads(json.dumps(rig_cfg, default=np.ndarray.tolist)),
+            "rig": None if rig_cfg is None else json.loads(json.dumps(rig_cfg, default=lambda a: a.tolist())),
             "can": reader.can_name, "piper_sdk": getattr(piper_sdk, "__version__", "unknown"),
             "alignment": {"method": ALIGNMENT, "camera_latency_s": args.camera_latency_ms / 1000.0,
                           "can_stale_s": CAN_STALE_S, "rate_hz": RATE_HZ},

@@ -86,7 +86,8 @@ def rig_observer(rig: RealSenseRig, backend):
         rgb, depth, hand = rig.frames()
         s = backend.state()
         obs = policy_observation(head_rgb=rgb, head_depth_mm=depth, K=rig.K, cam_to_world=rig.cfg["head"]["cam_to_base"],
-                                 hand_rgb=hand, tcp_pose=ik.forward(s.q), gripper_qpos=np.array([s.finger, s.finger]))
+                                 hand_rgb=hand, tcp_pose=ik.forward(s.q), gripper_qpos=np.array([s.finger, s.finger]),
+                                 table_pose=rig.cfg.get("table_to_base"))  # as deploy/record.py records demos
         return to_policy_obs({k: torch.from_numpy(v)[None] for k, v in obs.items()})
 
     return observe

@@ -299,3 +299,38 @@ def test_run_piper_records_the_policys_episode_and_keeps_earlier_ones(tmp_path):
         assert list(g["rollout/chunk_step"][:]) == [0, 1, 2] and list(g["rollout/step"][:]) == [1, 2, 3]
         assert g["rollout/q_cmd"].shape == (3, 6) and np.isfinite(g["rollout/q_measured"][:]).all()
         assert json.loads(f["data"].attrs["env_args"])["type"] == "piper_rollout"
+
+
+def fake_episode(T, value):
+    return dict(actions=np.full((T, 10), value, np.float32), point_cloud=np.full((T, 1024, 6), value, np.float32),
+                robot0_eye_in_hand_image=np.full((T, 84, 84, 3), 7, np.uint8), robot0_eef_pos=np.full((T, 3), value),
+                robot0_eef_quat=np.tile([0, 0, 0, 1.0], (T, 1)), robot0_gripper_qpos=np.full((T, 2), value),
+                **{"rig/t_camera": np.arange(T) * 0.1 + value})
+
+
+def test_parts_resume_refuse_other_settings_and_round_trip(tmp_path):
+    """A session killed after two episodes: a re-run with the same settings finds them, other settings are
+    refused; the file written from them, adopted by the next session (--append), comes back the same."""
+    from e3flow.errors import UserError
+
+    out = tmp_path / "real.hdf5"
+    first = EpisodeParts(out, {"task": "stack_blocks"})
+    first.save({"success": True, "duration_s": 0.3}, **fake_episode(3, 1.0))
+    first.save({"success": False}, **fake_episode(4, 2.0))
+    with pytest.raises(UserError, match=r"real.hdf5.parts holds an unfinished recording with other settings"):
+        EpisodeParts(out, {"task": "assembly"})
+    again = EpisodeParts(out, {"task": "stack_blocks"})
+    assert [a["success"] for a, _ in again.episodes()] == [True, False]
+    assert again.write({"type": "piper_dry_run"}) == 2 and not again.dir.exists()
+    nxt = EpisodeParts(out, {"task": "stack_blocks"})
+    assert nxt.adopt(out) == 2
+    nxt.save({"success": True}, **fake_episode(2, 3.0))
+    nxt.write({"type": "piper_dry_run"})
+    with h5py.File(out) as f:
+        assert list(f["data"]) == ["demo_0", "demo_1", "demo_2"]
+        assert [list(f[f"mask/{m}"][:]) for m in ("train", "valid", "failure")] == [[b"demo_0"], [b"demo_2"], [b"demo_1"]]
+        g = f["data/demo_1"]
+        assert g.attrs["num_samples"] == 4 and not g.attrs["success"]
+        np.testing.assert_array_equal(g["rig/t_camera"][:], np.arange(4) * 0.1 + 2.0)
+        np.testing.assert_array_equal(g["obs/point_cloud"][:], np.full((4, 1024, 6), 2.0, np.float32))
+        assert f["data/demo_0"].attrs["duration_s"] == 0.3
