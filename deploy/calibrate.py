@@ -536,6 +536,12 @@ def rig_views(args, camera: str) -> tuple[list[View], np.ndarray, np.ndarray]:
         poses = np.asarray(json.loads(Path(args.poses).read_text()), float)
         if poses.ndim != 2 or poses.shape[1] != 6:
             raise ValueError(f"--poses {args.poses}: expected a JSON list of 6-joint lists (rad), got shape {poses.shape}")
+    if args.out.exists() and not (args.head_serial and args.hand_serial):  # --update: the file's serials
+        known = json.loads(args.out.read_text())
+        args.head_serial = args.head_serial or known.get("head", {}).get("serial")
+        args.hand_serial = args.hand_serial or known.get("hand", {}).get("serial")
+    if not (args.head_serial and args.hand_serial):
+        raise UserError("the real rig needs --head-serial and --hand-serial (RealSense serial numbers: rs-enumerate-devices)")
     rig = RealSenseRig({"head": {"serial": args.head_serial}, "hand": {"serial": args.hand_serial}})
     K, dist = (rig.K, rig.dist) if camera == "head" else (rig.K_hand, rig.dist_hand)
     backend = PiperSDKBackend(args.can)
