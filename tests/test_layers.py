@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: bottom to top; packages that share a layer are siblings and may not import each other
 LAYERS = [("contract",), ("robots",), ("e3flow",), ("envs", "deploy"), ("apps",)]
 #: application scripts (run by path): they stand with the top layer and may import across
-SCRIPTS = {"deploy/run_piper.py", "envs/collect.py"}
+SCRIPTS = {"deploy/run_piper.py", "deploy/record.py", "deploy/calibrate.py", "deploy/check_rig.py", "envs/collect.py"}
 #: third-party imports a package may not make at all
 SIMULATORS = {"sapien", "mani_skill", "gymnasium", "gym", "robosuite", "mujoco", "mimicgen"}
 FORBIDDEN = {"contract": SIMULATORS, "robots": SIMULATORS, "e3flow": SIMULATORS}
