@@ -6,15 +6,16 @@
 The pair (piper_sdk's ``MasterSlaveConfig``: 0xFA the leader, 0xFC the follower) shares one CAN bus; this PC only
 listens on it (piper_sdk's C_PiperInterface_V2, nothing sent): the leader's control frames
 (``GetArmJointCtrl`` 0x155-0x157, ``GetArmGripperCtrl`` 0x159) are the demonstration's action, the follower's
-feedback (``GetArmJointMsgs`` 0x2A5-0x2A7, ``GetArmGripperMsgs`` 0x2A8) its proprioception. At the policy's 10 Hz
+feedback (``GetArmJointMsgs`` 0x2A5-0x2A7, ``GetArmGripperMsgs`` 0x2A8) its proprioception, read each time the SDK
+has parsed the last joint frame of a set. At the policy's 10 Hz
 each step takes one camera frame set (head D435 RGB-D, wrist D435 RGB) and aligns both arms to the frame's time:
 
     observation = envs/observation.policy_observation(head cloud, wrist image, tcp = URDF FK of the follower's
                   joints, gripper = the follower's finger opening)            (the twin's own function)
     action      = [FK of the leader's joints: position, rotation columns 1, 2; the leader's finger command] (10,)
 
-Alignment: the CAN samples (python-can's receive timestamps, host clock) are linearly interpolated to the camera
-frame's timestamp (host clock when the frame set arrived, less ``--camera-latency-ms``); the file's env_args
+Alignment: each arm's joint sets (at the python-can receive timestamp, host clock, of their last frame) are
+linearly interpolated to the camera frame's timestamp (host clock when the frame set arrived, less ``--camera-latency-ms``); the file's env_args
 ``alignment`` says so, and ``rig/t_*`` hold every step's times.
 
 Keys (a foot pedal set to send Space or Enter works as the one key): Space / Enter start an episode, and while
@@ -35,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import json
 import math
 import os
@@ -45,6 +47,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass
+from importlib import metadata
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script from anywhere
@@ -65,8 +68,9 @@ from robots.piper.kinematics import PiperIK  # noqa: E402
 
 RATE_HZ = 10  # the policy's rate
 CAN_STALE_S = 0.05  # a CAN sample further than this from the frame's time does not count (the arms report at 200 Hz)
-ALIGNMENT = ("linear interpolation of each arm's CAN samples (python-can receive timestamps, host clock) to the "
-             "camera frame set's timestamp (host clock at its arrival, less camera_latency_s)")
+ALIGNMENT = ("linear interpolation of each arm's joint-set samples (the python-can receive timestamp, host clock, of "
+             "the set's last joint frame: leader 0x157, follower 0x2A7) to the camera frame set's timestamp (host "
+             "clock at its arrival, less camera_latency_s)")
 
 
 # ---- the bus ---------------------------------------------------------------------------------------------------
@@ -89,8 +93,8 @@ class Track:
 
     def at(self, t: float, wait_s: float = 2 * CAN_STALE_S) -> tuple[np.ndarray, float] | None:
         """(values (7,) at time t, the time of the nearest sample used), waiting up to ``wait_s`` for a sample
-        after t; linear between the samples around t, the newest one if none is after t yet; None when the
-        nearest sample is more than CAN_STALE_S from t (the arm is silent)."""
+        after t; linear between the samples around t when they are at most CAN_STALE_S apart, else the nearest one
+        (never across a gap in the stream); None when that is more than CAN_STALE_S from t (the arm is silent)."""
         with self._new:
             self._new.wait_for(lambda: self._samples and self._samples[-1][0] >= t, timeout=wait_s)
             samples = list(self._samples)
@@ -102,59 +106,73 @@ class Track:
             j = min(k, len(times) - 1)
             return (samples[j][1], times[j]) if abs(times[j] - t) <= CAN_STALE_S else None
         (t0, v0), (t1, v1) = samples[k - 1], samples[k]
-        if min(t - t0, t1 - t) > CAN_STALE_S:
-            return None
+        if t1 - t0 > CAN_STALE_S:
+            near = (t0, v0) if t - t0 <= t1 - t else (t1, v1)
+            return (near[1], near[0]) if abs(near[0] - t) <= CAN_STALE_S else None
         w = (t - t0) / max(t1 - t0, 1e-9)
         return (1 - w) * v0 + w * v1, (t0 if t - t0 <= t1 - t else t1)
 
 
 class PairReader:
-    """A PC on the leader/follower bus, listening only: polls piper_sdk's latest leader commands and follower
-    feedback (1 kHz) into two Tracks, a sample whenever a message's timestamp changes."""
+    """A PC on the leader/follower bus, listening only, through piper_sdk: after the SDK has parsed the last joint
+    frame of a set (the leader's 0x157, the follower's 0x2A7) its getters hold the whole set, which becomes one
+    sample (6 joints + the latest gripper value) at that frame's receive timestamp. Event-driven, in the SDK's
+    read thread: no tick is missed and no sample mixes two ticks, however late the thread runs."""
 
-    def __init__(self, can_name: str, virtual: bool = False, poll_hz: float = 1000.0):
-        self.can_name, self.virtual, self.period = can_name, virtual, 1.0 / poll_hz
+    LEADER_LAST, FOLLOWER_LAST = 0x157, 0x2A7
+
+    def __init__(self, can_name: str, virtual: bool = False):
+        self.can_name, self.virtual = can_name, virtual
         self.leader, self.follower = Track("leader"), Track("follower")
-        self.piper, self._stop, self._thread = None, threading.Event(), None
+        self.piper = None
 
     def connect(self) -> None:
-        from piper_sdk import C_PiperInterface_V2  # the optional hardware extra: imported only to read the bus
-
+        self.piper = listening_interface()(self.can_name, judge_flag=False, can_auto_init=False)
+        self.piper.on_frame = self._on_frame
         if self.virtual:
-            self.piper = C_PiperInterface_V2(self.can_name, judge_flag=False, can_auto_init=False)
             self.piper.CreateCanBus(self.can_name, bustype="virtual", judge_flag=False)
-        else:
-            self.piper = C_PiperInterface_V2(self.can_name, judge_flag=True)
+        else:  # SocketCAN, checked to exist and be up (judge_flag) as piper_sdk does by default
+            try:
+                self.piper.CreateCanBus(self.can_name, bustype="socketcan", judge_flag=True)
+            except ConnectionError as e:
+                raise UserError(f"--can {self.can_name}: cannot open the CAN interface ({e}); is it up? "
+                                f"sudo ip link set {self.can_name} up type can bitrate 1000000") from e
         self.piper.ConnectPort(piper_init=False)  # no start-up queries: the PC must not talk to the pair
-        self._thread = threading.Thread(target=self._poll, daemon=True, name="pair-reader")
-        self._thread.start()
 
-    def _poll(self) -> None:
-        last_leader = last_follower = 0.0
-        while not self._stop.is_set():
-            lead = self.piper.GetArmJointCtrl()
-            if lead.time_stamp and lead.time_stamp != last_leader:
-                last_leader = lead.time_stamp
-                j = lead.joint_ctrl
-                um = self.piper.GetArmGripperCtrl().gripper_ctrl.grippers_angle  # total opening, 0.001 mm
-                self.leader.add(lead.time_stamp, [*_mdeg_to_rad(j), um / 2e6])
-            fol = self.piper.GetArmJointMsgs()
-            if fol.time_stamp and fol.time_stamp != last_follower:
-                last_follower = fol.time_stamp
-                um = self.piper.GetArmGripperMsgs().gripper_state.grippers_angle
-                self.follower.add(fol.time_stamp, [*_mdeg_to_rad(fol.joint_state), um / 2e6])
-            time.sleep(self.period)
+    def _on_frame(self, can_id: int, t: float) -> None:
+        if can_id == self.LEADER_LAST:
+            um = self.piper.GetArmGripperCtrl().gripper_ctrl.grippers_angle  # total opening, 0.001 mm
+            self.leader.add(t, [*_mdeg_to_rad(self.piper.GetArmJointCtrl().joint_ctrl), um / 2e6])
+        elif can_id == self.FOLLOWER_LAST:
+            um = self.piper.GetArmGripperMsgs().gripper_state.grippers_angle
+            self.follower.add(t, [*_mdeg_to_rad(self.piper.GetArmJointMsgs().joint_state), um / 2e6])
 
     def silent(self, now: float, within_s: float = 0.5) -> list[str]:
         """The arms that sent nothing in the last ``within_s`` seconds."""
         return [tr.name for tr in (self.leader, self.follower) if (s := tr.latest()) is None or now - s[0] > within_s]
 
     def close(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=1.0)
         if self.piper is not None:
+            self.piper.on_frame = None
             self.piper.DisconnectPort()
+
+
+@functools.lru_cache(maxsize=None)
+def listening_interface():
+    """piper_sdk's C_PiperInterface_V2 that calls ``on_frame(can_id, timestamp)`` after parsing each frame (its own
+    singleton registry: one per CAN name, apart from plain interfaces)."""
+    from piper_sdk import C_PiperInterface_V2  # the optional hardware extra: imported only to read the bus
+
+    class ListeningPiper(C_PiperInterface_V2):
+        _instances: dict = {}
+        on_frame = None
+
+        def ParseCANFrame(self, rx_message):
+            super().ParseCANFrame(rx_message)
+            if self.on_frame is not None and rx_message is not None:
+                self.on_frame(rx_message.arbitration_id, rx_message.timestamp)
+
+    return ListeningPiper
 
 
 def _mdeg_to_rad(j) -> np.ndarray:
@@ -312,13 +330,17 @@ class Recorder:
         self.num_demos, self.status, self.period = num_demos, status, 1.0 / rate_hz
         self.ik = PiperIK()
         self.episode: Episode | None = None
-        self._last_line = 0.0
+        self._last_line, self.camera_error = 0.0, ""
 
     # ---- one step ----------------------------------------------------------------------------------------------
     def step(self) -> bool:
         """One frame set and both arms at its time into the episode; False (a dropped frame) when an arm is
         silent at that time."""
-        frame = self.cameras.grab()
+        try:
+            frame = self.cameras.grab()
+        except RuntimeError as e:  # a RealSense frame that did not arrive in time: one dropped frame
+            self.camera_error = str(e)
+            return False
         lead, fol = self.reader.leader.at(frame.t), self.reader.follower.at(frame.t)
         if lead is None or fol is None:
             return False
@@ -347,7 +369,7 @@ class Recorder:
         dur = now - ep.started
         rate = (len(ep) - 1) / (ep.rig["t_camera"][-1] - ep.rig["t_camera"][0]) if len(ep) > 1 else 0.0
         line = (f"episode {ep.index} | {dur:5.1f} s | {rate:4.1f} Hz | {len(ep)} frames | "
-                f"dropped {ep.dropped}")
+                f"dropped {ep.dropped}" + (f" | last camera error: {self.camera_error}" if self.camera_error else ""))
         print(("\r" + line) if self.status.isatty() else line, end="" if self.status.isatty() else "\n",
               file=self.status, flush=True)
 
@@ -405,13 +427,13 @@ class Recorder:
                         self.episode.dropped += 1
                     self._progress(time.time())
                 next_t += self.period
-                late = time.time() - next_t
-                if late > 0:  # the step overran its slot: the slots it covered are dropped frames
-                    missed = math.ceil(late / self.period)
+                behind = time.time() - next_t
+                if behind >= self.period:  # the step overran by whole slots: those are dropped frames
+                    missed = math.floor(behind / self.period)
                     next_t += missed * self.period
                     if self.episode is not None:
                         self.episode.dropped += missed
-                time.sleep(max(0.0, next_t - time.time()))
+                time.sleep(max(0.0, next_t - time.time()))  # a little late: the next step starts at once
         except KeyboardInterrupt:
             interrupted = True
             if self.episode is not None:
@@ -487,13 +509,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def env_args(args, rig_cfg: dict | None, cameras, reader: PairReader) -> dict:
     """What the file's data is and how it was recorded (robomimic's ``env_args``)."""
-    import piper_sdk
-
+    try:
+        sdk = metadata.version("piper_sdk")
+    except metadata.PackageNotFoundError:
+        sdk = "not installed"
     return {"env_name": TASK_ENVS[args.task], "task": args.task, "format_version": FORMAT_VERSION,
             "type": "piper_dry_run" if args.dry_run else "piper_real", "real": not args.dry_run,
             "rig_file": None if args.cameras is None else str(args.cameras.resolve()),
             "rig": None if rig_cfg is None else json.loads(json.dumps(rig_cfg, default=lambda a: a.tolist())),
-            "can": reader.can_name, "piper_sdk": getattr(piper_sdk, "__version__", "unknown"),
+            "can": reader.can_name, "piper_sdk": sdk,
             "alignment": {"method": ALIGNMENT, "camera_latency_s": args.camera_latency_ms / 1000.0,
                           "can_stale_s": CAN_STALE_S, "rate_hz": RATE_HZ},
             "env_kwargs": {"control_freq": RATE_HZ, "robot": "piper", "frame": "robot base",

@@ -49,7 +49,8 @@ class SimulatedPiper:
         self.mode: dict | None = None
         self.frames: deque[tuple[int, dict]] = deque(maxlen=10_000)  # the latest decoded commands (4 per tick)
         self.dt = 1.0 / rate_hz
-        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False)
+        self.t_step = 0.0  # the bus timestamp of the last tick's feedback frames (one for all, as for the leader)
+        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False, preserve_timestamps=True)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name="simulated-piper")
         self._thread.start()
@@ -77,9 +78,10 @@ class SimulatedPiper:
 
     # ---- the arm ----------------------------------------------------------------------------------------------
     def _send(self, cid: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=cid, data=data, is_extended_id=False))
+        self.bus.send(can.Message(timestamp=self.t_step, arbitration_id=cid, data=data, is_extended_id=False))
 
     def _step(self) -> None:
+        self.t_step = time.time()
         streaming = self.mode is not None and self.mode["ctrl_mode"] == 0x01
         if self.enabled.all() and streaming:  # the real arm ignores targets until enabled and in CAN mode
             self.q += np.clip(self.q_target - self.q, -MAX_SPEED * self.dt, MAX_SPEED * self.dt)

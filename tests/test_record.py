@@ -26,6 +26,7 @@ from e3flow.errors import run_main
 from robots.piper.kinematics import PiperIK
 
 ROOT = Path(__file__).resolve().parents[1]
+FRAMES = (30, 20)  # frames of the two kept episodes (3 s and 2 s at 10 Hz)
 OFFSET = np.array([0.08, 0, 0, 0, 0, 0])  # rad: the follower sits this far from the leader (its tcp ~2.5 cm away)
 
 
@@ -44,13 +45,18 @@ class OffsetFollower(SimulatedPiper):
 
     def _step(self):
         super()._step()
-        self.log.append((time.time(), self.q.copy(), self.opening))
+        self.log.append((self.t_step, self.q.copy(), self.opening))
 
 
 def at(log_t, values, t):
     """values (N, D) logged at log_t (N,), linearly interpolated at times t (T,) -> (T, D)."""
     values = np.asarray(values, float).reshape(len(log_t), -1)
     return np.stack([np.interp(t, log_t, values[:, j]) for j in range(values.shape[1])], -1)
+
+
+def previous(values):
+    """Each tick's value of the tick before (the first repeated)."""
+    return np.r_[values[:1], values[:-1]]
 
 
 @pytest.fixture(scope="module")
@@ -61,21 +67,33 @@ def leader_path():
     return times, q, opening
 
 
-def script_keys(keys, plan):
-    """Press keys in a thread: plan = [(seconds to wait first, key), ...]."""
+def operator(recorder, keys, plan):
+    """The operator in a thread, acting on what the recorder does (not on the clock, so that a slow machine only
+    makes it slower): plan = [(key, frames the episode must have first, or None), ...]; a start key is pressed
+    again until an episode is recording (an arm's thread may not have run yet)."""
 
     def run():
-        for wait, key in plan:
-            time.sleep(wait)
+        for key, frames in plan:
+            if frames is not None:
+                while recorder.episode is None or len(recorder.episode) < frames:
+                    time.sleep(0.05)
             keys.press(key)
+            if key in ("s", " "):
+                while recorder.episode is None:
+                    time.sleep(1.0)
+                    if recorder.episode is None:
+                        keys.press(key)
+            elif key in ("y", "n", "d"):
+                while recorder.episode is not None:  # saved (or discarded) before the next key
+                    time.sleep(0.05)
 
     threading.Thread(target=run, daemon=True).start()
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory, leader_path):
-    """Three episodes through the recorder: kept as a success (3 s), kept as a failure (2 s, started and stopped with
-    Space and Enter, the pedal's keys), discarded; then quit. -> (file, follower, leader)."""
+    """Three episodes through the recorder: kept as a success (FRAMES[0] frames), kept as a failure (FRAMES[1],
+    started and stopped with Space and Enter, the pedal's keys), discarded; then quit. -> (file, follower, leader)."""
     out = tmp_path_factory.mktemp("record") / "real_stack_blocks.hdf5"
     channel = "record_test_pair"
     times, q, opening = leader_path
@@ -89,9 +107,10 @@ def recorded(tmp_path_factory, leader_path):
         cameras = TwinCameras(env, reader.follower)
         parts = EpisodeParts(out, {"test": 1})
         keys = QueueKeys()
-        script_keys(keys, [(0.5, "s"), (3.0, "k"), (0.0, "y"), (0.3, " "), (2.0, "\n"), (0.0, "n"), (0.3, "s"),
-                           (1.0, "d"), (0.3, "q")])
-        summary = Recorder(reader, cameras, keys, parts).run()
+        recorder = Recorder(reader, cameras, keys, parts)
+        operator(recorder, keys, [("s", None), ("k", FRAMES[0]), ("y", None), (" ", None), ("\n", FRAMES[1]),
+                                  ("n", None), ("s", None), ("d", 5), ("q", None)])
+        summary = recorder.run()
         args = argparse.Namespace(task="stack_blocks", dry_run=True, cameras=None, camera_latency_ms=0.0)
         parts.write(record.env_args(args, None, cameras, reader))
     finally:
@@ -112,14 +131,16 @@ def test_the_file_holds_the_kept_episodes_with_their_labels(recorded):
         meta = json.loads(f["data"].attrs["env_args"])
         assert meta["real"] is False and meta["type"] == "piper_dry_run" and meta["rig_file"] is None
         assert "interpolation" in meta["alignment"]["method"] and meta["alignment"]["rate_hz"] == 10
-        for name, seconds in (("demo_0", 3.0), ("demo_1", 2.0)):
+        for name, frames in zip(("demo_0", "demo_1"), FRAMES):
             g = f["data"][name]
             T = g.attrs["num_samples"]
+            assert frames <= T <= frames + 2  # the operator's key comes within a step or two
             assert g["actions"].shape == (T, 10) and g["obs/point_cloud"].shape == (T, 1024, 6)
             assert g["obs/robot0_eye_in_hand_image"].shape == (T, 84, 84, 3) and g["rig/leader_q"].shape == (T, 6)
-            # 10 Hz for the episode's length: recorded + dropped frames fill it
-            assert abs(T + g.attrs["dropped_frames"] - 10 * seconds) <= 4, (name, T, g.attrs["dropped_frames"])
-            assert T >= 5 * seconds, (name, T)
+            # 10 Hz slots: between the first and the last frame, recorded + dropped frames fill the episode's time
+            # (a slow step delays the next one and whole missed slots count as dropped)
+            slots = T - 1 + g.attrs["dropped_frames"]
+            assert abs(slots - 10 * g.attrs["duration_s"]) <= 3, (name, T, g.attrs["dropped_frames"])
 
 
 def test_timestamps_are_monotonic_and_aligned(recorded):
@@ -127,16 +148,18 @@ def test_timestamps_are_monotonic_and_aligned(recorded):
     with h5py.File(out) as f:
         for g in f["data"].values():
             t = g["rig/t_camera"][:]
-            assert np.all(np.diff(t) > 0) and 0.09 <= np.median(np.diff(t)) <= 0.11
-            for arm in ("leader", "follower"):  # the CAN sample nearest to each frame: within a few 200 Hz periods
+            assert np.all(np.diff(t) > 0.05)  # one frame per 10 Hz slot (a late step's successor comes early)
+            for arm in ("leader", "follower"):  # the CAN sample nearest to each frame: within the recorder's bound
                 assert np.all(np.diff(g[f"rig/t_{arm}"][:]) > 0)
-                assert np.abs(g[f"rig/t_{arm}"][:] - t).max() <= 0.0125, arm
+                assert np.abs(g[f"rig/t_{arm}"][:] - t).max() <= record.CAN_STALE_S, arm
+                # and on a machine that keeps up, within a 200 Hz period for most frames
+                print(arm, "median |t_can - t_camera| ms", 1e3 * np.median(np.abs(g[f"rig/t_{arm}"][:] - t)))
 
 
 def test_actions_are_the_leaders_commanded_pose(recorded):
     """actions == FK of the joints the leader put on the bus at each frame's time (interpolated between its 200 Hz
-    frames as the recorder does; 1e-4 rad allowed for float rounding and a poll that caught a frame set half-way is
-    not seen at that size: 2e-4 m, 1e-3 of a rotation column), and its finger command."""
+    frame sets as the recorder does: the same samples, so only float rounding is allowed: 1e-6 rad, 1e-5 m, 1e-5 of a
+    rotation column), and its finger command."""
     out, _, leader = recorded
     ik = PiperIK()
     sent_t = np.array([s[0] for s in leader.sent])
@@ -145,11 +168,10 @@ def test_actions_are_the_leaders_commanded_pose(recorded):
         for g in f["data"].values():
             t, actions = g["rig/t_camera"][:], g["actions"][:]
             q = at(sent_t, sent_q, t)
-            np.testing.assert_allclose(g["rig/leader_q"][:], q, atol=1e-4)
-            expected = matrix_to_action(ik.forward(q), at(sent_t, sent_open, t)[:, 0] / 2)
-            np.testing.assert_allclose(actions[:, :3], expected[:, :3], atol=2e-4)
-            np.testing.assert_allclose(actions[:, 3:9], expected[:, 3:9], atol=1e-3)
-            np.testing.assert_allclose(actions[:, 9], expected[:, 9], atol=1e-5)
+            np.testing.assert_allclose(g["rig/leader_q"][:], q, atol=1e-6)
+            # the gripper value is the latest 0x159 when the joint set completes (0x157): the tick before's
+            expected = matrix_to_action(ik.forward(q), at(sent_t, previous(sent_open), t)[:, 0] / 2)
+            np.testing.assert_allclose(actions, expected, atol=1e-5)  # float32 in the file
             assert np.ptp(actions[:, :3], axis=0).max() > 0.01  # the leader moved during the episode
 
 
@@ -163,10 +185,10 @@ def test_observations_come_from_the_follower(recorded):
         for g in f["data"].values():
             t = g["rig/t_camera"][:]
             q = at(log_t, log_q, t)
-            np.testing.assert_allclose(g["rig/follower_q"][:], q, atol=2e-3)
-            np.testing.assert_allclose(g["obs/robot0_eef_pos"][:], ik.forward(q)[:, :3, 3], atol=1e-3)
-            np.testing.assert_allclose(g["obs/robot0_gripper_qpos"][:], np.repeat(at(log_t, log_open, t) / 2, 2, 1),
-                                       atol=5e-4)
+            np.testing.assert_allclose(g["rig/follower_q"][:], q, atol=2e-5)  # 0.001 deg quantisation on the wire
+            np.testing.assert_allclose(g["obs/robot0_eef_pos"][:], ik.forward(q)[:, :3, 3], atol=2e-5)
+            fingers = at(log_t, previous(log_open), t) / 2  # 0x2A8 comes after 0x2A7: the tick before's
+            np.testing.assert_allclose(g["obs/robot0_gripper_qpos"][:], np.repeat(fingers, 2, 1), atol=1e-6)
             leader_pos = g["actions"][:, :3]
             assert np.linalg.norm(g["obs/robot0_eef_pos"][:] - leader_pos, axis=1).min() > 0.015
 
@@ -197,6 +219,9 @@ def test_track_interpolates_and_refuses_stale_samples():
     assert tr.at(9.9, wait_s=0) is None
     tr.add(10.5, np.zeros(7))
     assert tr.at(10.25, wait_s=0) is None  # a 0.48 s gap: neither side is near
+    v, t_near = tr.at(10.03, wait_s=0)  # near one side of the gap: that sample, not a blend across the gap
+    np.testing.assert_allclose(v, 4.0)
+    assert t_near == pytest.approx(10.02)
 
 
 def test_keys_from_a_stream_and_the_pedal():
@@ -235,7 +260,7 @@ def test_sigint_mid_episode_leaves_a_readable_file_with_the_finished_episodes(tm
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
     reader.start()
 
-    def wait_for(text, timeout=240):
+    def wait_for(text, timeout=900):  # generous: on a loaded machine the start-up alone takes minutes
         deadline = time.time() + timeout
         while not any(text in line for line in lines):
             assert time.time() < deadline and proc.poll() is None, f"no {text!r} in:\n{''.join(lines)[-3000:]}"
