@@ -22,10 +22,10 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import JOB_LR, JOB_OBS_STEPS, run_job
+from apps.job import JOB_LR, JOB_OBS_STEPS, collection_seeds, run_job
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
-from e3flow.dataset import read_hdf5
+from e3flow.dataset import DemoDataset, read_hdf5
 from e3flow.devices import DEVICE_HELP, resolve_device
 from e3flow.errors import UserError, add_debug_argument, run_main
 from e3flow.policy import E3FlowPolicy
@@ -108,6 +108,15 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def training_seeds(run: Path, episodes: int) -> list[int]:
+    """The collection seeds of the first ``episodes`` demos the run at ``run`` trained on (train_config.json)."""
+    cfg_file = run / "train_config.json"
+    if not cfg_file.is_file():
+        raise UserError(f"--training-seeds: {run} has no train_config.json (it needs the run folder)")
+    cfg = TrainConfig.from_json(cfg_file)
+    return collection_seeds(Path(cfg.data), DemoDataset.names_in(cfg.data, "train", cfg.n_demos, cfg.seed)[:episodes])
+
+
 def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True, help="run folder (uses checkpoints/best, else checkpoints/last) "
                                                        "or a folder with config.json + model.safetensors")
@@ -120,6 +129,9 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--workers", type=int, default=1,
                    help="processes running the episodes, each loading the checkpoint (the same results as one)")
+    p.add_argument("--training-seeds", action="store_true",
+                   help="a fit check, not a success rate: the episodes of the run's first EPISODES training demos, "
+                        "from their own collection seeds (default out: RUN/eval_training)")
 
 
 @command("eval", "evaluate a checkpoint on its twin task; prints and writes a JSON summary", _eval_arguments)
@@ -134,10 +146,11 @@ def _eval(args: argparse.Namespace) -> int:
         task = TrainConfig.from_json(cfg_file).task
     if args.workers < 1:
         raise UserError(f"--workers {args.workers}: must be at least 1")
-    out = Path(args.out) if args.out else run / "eval"
+    seeds = training_seeds(run, args.episodes) if args.training_seeds else None
+    out = Path(args.out) if args.out else run / ("eval_training" if seeds else "eval")
     summary = evaluate(None, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
                        max_steps=args.max_steps, workers=args.workers, checkpoint=folder,
-                       device=resolve_device(args.device))
+                       device=resolve_device(args.device), seeds=seeds)
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=2))
     return 0
 

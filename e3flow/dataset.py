@@ -109,12 +109,19 @@ class DemoDataset(torch.utils.data.Dataset):
         """The epoch of the samples' random draws (before the epoch's DataLoader starts its workers)."""
         self.epoch = epoch
 
-    def _split(self, f, split: str) -> list[str]:
+    @staticmethod
+    def _split(f, split: str) -> list[str]:
         demos = sorted(f["data"], key=lambda n: int(n.split("_")[-1]))
         key = f"mask/{'valid' if split == 'valid' else 'train'}"
         if split == "all" or key not in f:
             return demos
         return [n.decode() if isinstance(n, bytes) else n for n in f[key][:]]
+
+    @classmethod
+    def names_in(cls, path: str | Path, split: str = "train", n_demos: int | None = None, seed: int = 0) -> list[str]:
+        """The demos (data/demo_i names) a DemoDataset of these arguments reads, without loading them."""
+        with read_hdf5(Path(path)) as f:
+            return cls._subset(cls._split(f, split), n_demos, seed)
 
     @staticmethod
     def _subset(names: list[str], n_demos: int | None, seed: int) -> list[str]:

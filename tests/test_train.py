@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 
+from apps.cli import training_seeds
 from e3flow.dataset import DemoDataset
 from e3flow.errors import UserError
 from e3flow.policy import E3FlowPolicy
@@ -321,3 +322,27 @@ def test_best_checkpoint_is_the_callbacks_best_success_later_on_a_tie(tmp_path):
     lines = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["eval_success"] for r in lines] == [0.2, 0.5, 0.5, 0.1]
     assert not any("valid_pos_mm" in r for r in lines)  # valid_every 0: none
+
+
+def test_one_observation_step_reaches_the_policy_and_the_windows(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    trainer = Trainer(TrainConfig(data=str(data), out=str(tmp_path / "run"), batch_size=4, fusion="none",
+                                  augment=False, n_obs_steps=1, max_steps=1))
+    assert trainer.policy.config.n_obs_steps == 1
+    sample = trainer.train_set[0]
+    assert sample["point_cloud"].shape[0] == 1 and sample["action"].shape[0] == trainer.policy.config.horizon
+    trainer.train()
+    saved = json.loads((tmp_path / "run" / "checkpoints" / "last" / "config.json").read_text())
+    assert saved["n_obs_steps"] == 1
+
+
+def test_training_seeds_are_the_runs_own_demos(tmp_path):
+    data = make_file(tmp_path / "d.hdf5", n_demos=6)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "train_config.json").write_text(json.dumps(TrainConfig(data=str(data), n_demos=3, seed=4).to_dict()))
+    names = DemoDataset.names_in(data, "train", 3, 4)
+    assert len(names) == 3 and names != DemoDataset.names_in(data, "train")[:3]  # a seeded subset, not the first 3
+    # make_file's demo_i has seed i
+    assert training_seeds(run, 2) == [int(n.split("_")[-1]) for n in names[:2]]
