@@ -25,20 +25,22 @@ def solved(camera: str, views, K, fk):
     return cal.solve(camera, [T for T, _ in pairs], [d for _, d in pairs], BOARD, K)
 
 
-@pytest.fixture(scope="module")
-def head():
-    twin = cal.TwinViews(BOARD, "head")
+def twin_views(camera: str):
+    """N_VIEWS rendered views of ``camera``, its intrinsics and the twin's true camera pose."""
+    twin = cal.TwinViews(BOARD, camera)
     out = twin.views(N_VIEWS), twin.K, twin.truth()
     twin.close()
     return out
+
+
+@pytest.fixture(scope="module")
+def head():
+    return twin_views("head")
 
 
 @pytest.fixture(scope="module")
 def hand():
-    twin = cal.TwinViews(BOARD, "hand")
-    out = twin.views(N_VIEWS), twin.K, twin.truth()
-    twin.close()
-    return out
+    return twin_views("hand")
 
 
 @pytest.fixture(scope="module")
