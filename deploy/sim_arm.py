@@ -37,7 +37,34 @@ MAX_SPEED = 3.0  # rad/s, firmware cap
 GRIPPER_SPEED = 0.1  # m/s of total opening
 
 
-class SimulatedPiper:
+class BusDevice:
+    """A simulated device on a python-can virtual channel: ``_tick()`` every 1 / rate_hz s in a daemon thread.
+    Its frames of one tick share one timestamp (the real arms send them within microseconds)."""
+
+    def _start(self, channel: str, rate_hz: float, name: str) -> None:
+        self.dt = 1.0 / rate_hz
+        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False, preserve_timestamps=True)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name=name)
+        self._thread.start()
+
+    def _tick(self) -> None:
+        raise NotImplementedError
+
+    def _run(self) -> None:
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            self._tick()
+            next_t += self.dt
+            time.sleep(max(0.0, next_t - time.monotonic()))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        self.bus.shutdown()
+
+
+class SimulatedPiper(BusDevice):
     def __init__(self, channel: str, q0, opening_m: float = 0.07, rate_hz: float = 200.0, enabled: bool = False):
         """``enabled``: motors on from the start (a follower of a leader/follower pair, powered by its own
         controller; the leader's 0x151 frames put it in CAN command mode)."""
@@ -48,12 +75,8 @@ class SimulatedPiper:
         self.enabled = np.full(6, bool(enabled))
         self.mode: dict | None = None
         self.frames: deque[tuple[int, dict]] = deque(maxlen=10_000)  # the latest decoded commands (4 per tick)
-        self.dt = 1.0 / rate_hz
         self.t_step = 0.0  # the bus timestamp of the last tick's feedback frames (one for all, as for the leader)
-        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False, preserve_timestamps=True)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True, name="simulated-piper")
-        self._thread.start()
+        self._start(channel, rate_hz, "simulated-piper")
 
     # ---- decoding the SDK's commands --------------------------------------------------------------------------
     def _handle(self, msg: can.Message) -> None:
@@ -96,22 +119,13 @@ class SimulatedPiper:
             self._send(LOW_SPEED_FEEDBACK + i, struct.pack(">HhbBH", 240, 30, 30, status, 0))
         self._send(STATUS_FEEDBACK, bytes([0x01 if streaming else 0x00, 0, 0, 0, 0, 0, 0, 0]))
 
-    def _run(self) -> None:
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            while (msg := self.bus.recv(timeout=0)) is not None:
-                self._handle(msg)
-            self._step()
-            next_t += self.dt
-            time.sleep(max(0.0, next_t - time.monotonic()))
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        self.bus.shutdown()
+    def _tick(self) -> None:
+        while (msg := self.bus.recv(timeout=0)) is not None:
+            self._handle(msg)
+        self._step()
 
 
-class SimulatedLeader:
+class SimulatedLeader(BusDevice):
     """The leader arm of a leader/follower pair, moved along a scripted trajectory: ``times`` (N,) s increasing,
     ``q`` (N, 6) rad, ``opening`` (N,) total gripper opening in m, linearly interpolated and played forwards, then
     backwards, and so on (no jump at the ends), from construction. It sends control frames only, as the real
@@ -124,13 +138,8 @@ class SimulatedLeader:
             raise ValueError(f"leader trajectory: times (N,), q (N, 6), opening (N,) with N >= 2, got "
                              f"{self.times.shape}, {self.q.shape}, {self.opening.shape}")
         self.sent: deque[tuple[float, np.ndarray, float]] = deque(maxlen=100_000)  # (time, q rad, opening m)
-        self.dt = 1.0 / rate_hz
-        # one timestamp for the frames of a tick (the real leader sends them within microseconds)
-        self.bus = can.Bus(channel=channel, interface="virtual", receive_own_messages=False, preserve_timestamps=True)
         self.t0 = time.time()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True, name="simulated-leader")
-        self._thread.start()
+        self._start(channel, rate_hz, "simulated-leader")
 
     def position(self, t: float) -> tuple[np.ndarray, float]:
         """The leader's joints (6,) rad and total opening (m) at wall time t (s), before quantisation."""
@@ -143,7 +152,7 @@ class SimulatedLeader:
     def _send(self, cid: int, data: bytes, t: float) -> None:
         self.bus.send(can.Message(timestamp=t, arbitration_id=cid, data=data, is_extended_id=False))
 
-    def _step(self) -> None:
+    def _tick(self) -> None:
         t = time.time()
         q, opening = self.position(t)
         mdeg = [round(math.degrees(x) * 1000) for x in q]
@@ -154,14 +163,3 @@ class SimulatedLeader:
         self._send(GRIPPER_CTRL, struct.pack(">iHBB", um, 1000, 0x01, 0), t)
         self.sent.append((t, np.radians(np.asarray(mdeg, float) / 1000.0), um / 1e6))
 
-    def _run(self) -> None:
-        next_t = time.monotonic()
-        while not self._stop.is_set():
-            self._step()
-            next_t += self.dt
-            time.sleep(max(0.0, next_t - time.monotonic()))
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=1.0)
-        self.bus.shutdown()
