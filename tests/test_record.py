@@ -170,14 +170,18 @@ def test_timestamps_are_monotonic_and_aligned(recorded):
                 print(arm, "median |t_can - t_camera| ms", 1e3 * np.median(np.abs(g[f"rig/t_{arm}"][:] - t)))
 
 
+def columns(log) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A simulated arm's (time, q (6,), opening) entries -> times (N,), joints (N, 6), openings (N,)."""
+    return tuple(np.array([entry[i] for entry in log]) for i in range(3))
+
+
 def test_actions_are_the_leaders_commanded_pose(recorded):
     """actions == FK of the joints the leader put on the bus at each frame's time (interpolated between its 200 Hz
     frame sets as the recorder does: the same samples, so only float rounding is allowed: 1e-6 rad, 1e-5 m, 1e-5 of a
     rotation column), and its finger command."""
     out, _, leader = recorded
     ik = PiperIK()
-    sent_t = np.array([s[0] for s in leader.sent])
-    sent_q, sent_open = np.array([s[1] for s in leader.sent]), np.array([s[2] for s in leader.sent])
+    sent_t, sent_q, sent_open = columns(leader.sent)
     with h5py.File(out) as f:
         for g in f["data"].values():
             t, t_near, actions = g["rig/t_camera"][:], g["rig/t_leader"][:], g["actions"][:]
@@ -195,8 +199,7 @@ def test_observations_come_from_the_follower(recorded):
     """eef pose and fingers are the follower's (FK of the joints it reported), 2.5 cm from the leader's command."""
     out, follower, _ = recorded
     ik = PiperIK()
-    log_t = np.array([s[0] for s in follower.log])
-    log_q, log_open = np.array([s[1] for s in follower.log]), np.array([s[2] for s in follower.log])
+    log_t, log_q, log_open = columns(follower.log)
     with h5py.File(out) as f:
         for g in f["data"].values():
             t, t_near = g["rig/t_camera"][:], g["rig/t_follower"][:]
