@@ -29,6 +29,12 @@ def to_mdeg(q) -> list[int]:
     return [round(math.degrees(float(x)) * 1000) for x in q]
 
 
+def from_mdeg(joints) -> np.ndarray:
+    """A piper_sdk joint message (``joint_1`` .. ``joint_6`` in 0.001 deg: feedback or control) -> (6,) rad."""
+    mdeg = [joints.joint_1, joints.joint_2, joints.joint_3, joints.joint_4, joints.joint_5, joints.joint_6]
+    return np.radians(np.asarray(mdeg, float) / 1000.0)
+
+
 class PiperSDKBackend:
     """The real arm over SocketCAN (``can_name``), or with ``virtual`` python-can's in-process virtual bus (where
     deploy/sim_arm.py plays the arm)."""
@@ -60,10 +66,8 @@ class PiperSDKBackend:
 
     def state(self) -> ArmState:
         msgs = self.piper.GetArmJointMsgs()
-        js = msgs.joint_state
-        mdeg = [js.joint_1, js.joint_2, js.joint_3, js.joint_4, js.joint_5, js.joint_6]
         opening_um = self.piper.GetArmGripperMsgs().gripper_state.grippers_angle
-        return ArmState(float(msgs.time_stamp), np.radians(np.asarray(mdeg, float) / 1000.0), opening_um / 2e6)
+        return ArmState(float(msgs.time_stamp), from_mdeg(msgs.joint_state), opening_um / 2e6)
 
     def command(self, q, finger: float) -> None:
         self.piper.JointCtrl(*to_mdeg(q))

@@ -46,7 +46,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run as a script 
 
 import cv2  # noqa: E402  (after the path)
 import numpy as np  # noqa: E402
-import pytorch_kinematics as pk  # noqa: E402
 import torch  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
@@ -54,7 +53,7 @@ from deploy.cameras import load_camera_file  # noqa: E402
 from e3flow.errors import UserError, add_debug_argument, run_main  # noqa: E402
 from e3flow.files import atomic_write  # noqa: E402
 from robots.piper import READY_QPOS  # noqa: E402
-from robots.piper.kinematics import URDF  # noqa: E402
+from robots.piper.kinematics import PiperFK  # noqa: E402
 
 #: SAPIEN camera frame (x forward, y left, z up: the URDF's camera_link) -> OpenCV camera frame, as a rotation whose
 #: columns are OpenCV's axes written in SAPIEN's: x_cv = -y, y_cv = -z, z_cv = x
@@ -142,25 +141,12 @@ def pose_error(T_est, T_true) -> tuple[float, float]:
             rotation_deg(T_est[:3, :3].T @ T_true[:3, :3]))
 
 
-class PiperFK:
-    """The URDF's forward kinematics: measured joints -> flange and tcp poses in the base frame."""
-
-    def __init__(self):
-        urdf = URDF.read_bytes()
-        self.chains = {link: pk.build_serial_chain_from_urdf(urdf, link).to(dtype=torch.float64)
-                       for link in ("link6", "tcp", "camera_link")}
-
-    def pose(self, link: str, q) -> np.ndarray:
-        """Joints (..., 6) -> T_base_link (..., 4, 4)."""
-        q = torch.as_tensor(np.asarray(q, float))
-        return self.chains[link].forward_kinematics(q.reshape(-1, 6)).get_matrix().reshape(*q.shape[:-1], 4, 4).numpy()
-
-    def urdf_wrist_camera(self) -> np.ndarray:
-        """T_flange_cam of the URDF's wrist camera (camera_link turned to OpenCV's axes): the fixed mount value
-        the twin renders with."""
-        T = np.linalg.inv(self.pose("link6", READY_QPOS)) @ self.pose("camera_link", READY_QPOS)
-        T[:3, :3] = T[:3, :3] @ SAPIEN_FROM_CV
-        return T
+def urdf_wrist_camera(fk: PiperFK) -> np.ndarray:
+    """T_flange_cam of the URDF's wrist camera (camera_link turned to OpenCV's axes): the fixed mount value the
+    twin renders with."""
+    T = np.linalg.inv(fk.pose("link6", READY_QPOS)) @ fk.pose("camera_link", READY_QPOS)
+    T[:3, :3] = T[:3, :3] @ SAPIEN_FROM_CV
+    return T
 
 
 # ---- detection --------------------------------------------------------------------------------------------------
@@ -404,10 +390,8 @@ class TwinViews:
     def truth(self) -> np.ndarray:
         """The camera's true pose: head T_base_cam (the untilted twin's world is the base frame), hand
         T_flange_cam (the twin's mounted camera read at the ready pose)."""
-        import torch as _torch
-
         q = np.concatenate([READY_QPOS, [0.035, 0.035]])
-        self.u.agent.robot.set_qpos(_torch.tensor(q, dtype=_torch.float32)[None])
+        self.u.agent.robot.set_qpos(torch.tensor(q, dtype=torch.float32)[None])
         self.u.scene.update_render()
         E = np.eye(4)
         E[:3] = self.sensor.get_params()["extrinsic_cv"][0].numpy()
@@ -416,9 +400,8 @@ class TwinViews:
 
     def render(self, q) -> np.ndarray:
         """Set the arm to joints q (6,), the board with it (head) or on the table (hand); the camera's RGB."""
-        import torch as _torch
 
-        self.u.agent.robot.set_qpos(_torch.tensor(np.concatenate([q, [0.0, 0.0]]), dtype=_torch.float32)[None])
+        self.u.agent.robot.set_qpos(torch.tensor(np.concatenate([q, [0.0, 0.0]]), dtype=torch.float32)[None])
         T = self.fk.pose("tcp", q) @ self.board_on_tcp if self.camera == "head" else self.board_on_table
         self.entity.set_pose(self.sapien.Pose(T.astype(np.float32)))
         self.u.scene.update_render()
@@ -687,7 +670,7 @@ def main(argv: list[str] | None = None) -> int:
     if dropped:
         print(f"views without the board ({MIN_CORNERS}+ corners): {dropped}", file=sys.stderr)
     sol = solve(args.camera, links, dets, args.board, K, dist)
-    print("\n".join(report(sol, truth, fk.urdf_wrist_camera() if args.camera == "hand" else None)))
+    print("\n".join(report(sol, truth, urdf_wrist_camera(fk) if args.camera == "hand" else None)))
     refusal = check(sol, args.max_px, args.max_mm, args.max_deg)
     if refusal:
         print(refusal, file=sys.stderr)

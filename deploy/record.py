@@ -57,6 +57,7 @@ import numpy as np  # noqa: E402  (after the path)
 import envs  # noqa: E402,F401  (Vulkan driver, registrations)
 from contract.actions import matrix_to_action  # noqa: E402
 from contract.observation import IMAGE_KEYS, OBS_KEYS, OPTIONAL_KEYS  # noqa: E402
+from deploy.backends import from_mdeg  # noqa: E402
 from deploy.cameras import RealSenseRig, load_camera_file  # noqa: E402
 from e3flow.demo_file import EpisodeParts, check_output_path, output_lock  # noqa: E402
 from e3flow.errors import UserError, add_debug_argument, run_main  # noqa: E402
@@ -142,10 +143,10 @@ class PairReader:
     def _on_frame(self, can_id: int, t: float) -> None:
         if can_id == self.LEADER_LAST:
             um = self.piper.GetArmGripperCtrl().gripper_ctrl.grippers_angle  # total opening, 0.001 mm
-            self.leader.add(t, [*_mdeg_to_rad(self.piper.GetArmJointCtrl().joint_ctrl), um / 2e6])
+            self.leader.add(t, [*from_mdeg(self.piper.GetArmJointCtrl().joint_ctrl), um / 2e6])
         elif can_id == self.FOLLOWER_LAST:
             um = self.piper.GetArmGripperMsgs().gripper_state.grippers_angle
-            self.follower.add(t, [*_mdeg_to_rad(self.piper.GetArmJointMsgs().joint_state), um / 2e6])
+            self.follower.add(t, [*from_mdeg(self.piper.GetArmJointMsgs().joint_state), um / 2e6])
 
     def silent(self, now: float, within_s: float = 0.5) -> list[str]:
         """The arms that sent nothing in the last ``within_s`` seconds."""
@@ -173,10 +174,6 @@ def listening_interface():
                 self.on_frame(rx_message.arbitration_id, rx_message.timestamp)
 
     return ListeningPiper
-
-
-def _mdeg_to_rad(j) -> np.ndarray:
-    return np.radians(np.array([j.joint_1, j.joint_2, j.joint_3, j.joint_4, j.joint_5, j.joint_6], float) / 1000.0)
 
 
 # ---- the cameras -----------------------------------------------------------------------------------------------

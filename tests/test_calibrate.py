@@ -13,6 +13,7 @@ import pytest
 import deploy.calibrate as cal
 from deploy.cameras import load_camera_file
 from e3flow.errors import run_main
+from robots.piper.kinematics import PiperFK
 
 N_VIEWS = 10
 BOARD = cal.BoardSpec()
@@ -45,7 +46,7 @@ def hand():
 
 @pytest.fixture(scope="module")
 def fk():
-    return cal.PiperFK()
+    return PiperFK()
 
 
 def test_the_head_camera_pose_is_recovered_from_a_board_on_the_gripper(head, fk):
@@ -64,7 +65,7 @@ def test_the_head_camera_pose_is_recovered_from_a_board_on_the_gripper(head, fk)
 def test_the_wrist_camera_mount_is_recovered_and_matches_the_urdf(hand, fk):
     views, K, truth = hand
     sol = solved("hand", views, K, fk)
-    for reference in (truth, fk.urdf_wrist_camera()):  # the twin's mounted camera, and the URDF's value
+    for reference in (truth, cal.urdf_wrist_camera(fk)):  # the twin's mounted camera, and the URDF's value
         mm, deg = cal.pose_error(sol.X, reference)
         assert mm < 5.0 and deg < 0.5, (mm, deg)
     table = cal.table_from_board(sol.Y, thickness=0.0005)  # the twin's board lies 0.5 mm above the table top

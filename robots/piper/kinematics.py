@@ -54,6 +54,27 @@ def pose_matrices(poses) -> torch.Tensor:
     return action_to_matrix(poses) if poses.shape[-1] == 10 else torch.as_tensor(poses, dtype=torch.float64)
 
 
+def chain_pose(chain, q) -> np.ndarray:
+    """Joint vectors (..., 6) -> the pose (..., 4, 4) of a pytorch_kinematics serial chain's end link, base frame."""
+    q = torch.as_tensor(np.asarray(q, float), dtype=torch.float64)
+    return chain.forward_kinematics(q.reshape(-1, 6)).get_matrix().reshape(*q.shape[:-1], 4, 4).numpy()
+
+
+class PiperFK:
+    """The URDF's forward kinematics to several links: measured joints -> flange (link6), tcp and wrist-camera
+    (camera_link) poses in the base frame."""
+
+    LINKS = ("link6", "tcp", "camera_link")
+
+    def __init__(self):
+        urdf = URDF.read_bytes()
+        self.chains = {link: pk.build_serial_chain_from_urdf(urdf, link).to(dtype=torch.float64) for link in self.LINKS}
+
+    def pose(self, link: str, q) -> np.ndarray:
+        """Joints (..., 6) -> T_base_link (..., 4, 4)."""
+        return chain_pose(self.chains[link], q)
+
+
 class PiperIK:
     def __init__(self, pos_tolerance: float = 5e-4, rot_tolerance: float = np.radians(0.3),
                  max_step: float = 0.6, max_iterations: int = 60, lr: float = 1.0):
@@ -80,8 +101,7 @@ class PiperIK:
 
     def forward(self, q) -> np.ndarray:
         """Joint vectors (..., 6) -> TCP poses (..., 4, 4) in the base frame."""
-        q = torch.as_tensor(q, dtype=torch.float64)
-        return self.chain.forward_kinematics(q.reshape(-1, 6)).get_matrix().reshape(*q.shape[:-1], 4, 4).numpy()
+        return chain_pose(self.chain, q)
 
     def pose_error(self, q, T_goal) -> tuple[np.ndarray, np.ndarray]:
         """Position (m) and rotation (rad) error of FK(q) (..., 6) against goal poses (..., 4, 4)."""
