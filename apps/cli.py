@@ -129,6 +129,10 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", help=DEVICE_HELP)
     p.add_argument("--workers", type=int, default=1,
                    help="processes running the episodes, each loading the checkpoint (the same results as one)")
+    p.add_argument("--n-action-steps", type=int, default=None,
+                   help="executed steps per predicted chunk (default: the checkpoint's config)")
+    p.add_argument("--inference-steps", type=int, default=None,
+                   help="sampling steps per chunk (default: the checkpoint's config, e.g. RF 10)")
     p.add_argument("--training-seeds", action="store_true",
                    help="a fit check, not a success rate: the episodes of the run's first EPISODES training demos, "
                         "from their own collection seeds (default out: RUN/eval_training)")
@@ -150,7 +154,8 @@ def _eval(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else run / ("eval_training" if seeds else "eval")
     summary = evaluate(None, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
                        max_steps=args.max_steps, workers=args.workers, checkpoint=folder,
-                       device=resolve_device(args.device), seeds=seeds)
+                       device=resolve_device(args.device), seeds=seeds,
+                       execution=dict(n_action_steps=args.n_action_steps, num_inference_steps=args.inference_steps))
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=2))
     return 0
 

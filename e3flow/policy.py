@@ -13,6 +13,8 @@ Actions are absolute world-frame TCP poses: position (3), rotation columns 1 and
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import time
 from collections import deque
@@ -220,6 +222,16 @@ class E3FlowPolicy(nn.Module):
                         if t.is_floating_point() and not torch.isfinite(t).all()), None)
         cause = f"the policy's {culprit!r} holds NaN or inf" if culprit else "no weight is non-finite"
         raise ValueError(f"predict_action: the predicted {', '.join(parts)} is NaN or inf ({cause})")
+
+    def set_execution(self, n_action_steps: int | None = None, num_inference_steps: int | None = None) -> None:
+        """Change how the trained policy is executed, not what it learnt: the executed steps per chunk and the
+        sampling steps (None keeps the config's). Validated like the config (n_action_steps within the horizon)."""
+        changes = {k: v for k, v in (("n_action_steps", n_action_steps),
+                                     ("num_inference_steps", num_inference_steps)) if v is not None}
+        if changes:
+            self.config = dataclasses.replace(self.config, **changes)
+            self.method = make_method(self.config)  # the sampler holds its step count
+            self.reset()
 
     def reset(self) -> None:
         """Clear the observation and action queues (call at every episode start)."""

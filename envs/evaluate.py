@@ -101,15 +101,17 @@ def _worker(job: tuple) -> tuple[list[dict], list[float]]:
     """One process's slice of the seeds, with the checkpoint it loads itself."""
     from e3flow.policy import E3FlowPolicy  # envs may import e3flow; only the workers need the policy class
 
-    checkpoint, device, threads, kwargs = job
+    checkpoint, device, threads, execution, kwargs = job
     torch.set_num_threads(threads)
-    return run_episodes(E3FlowPolicy.from_pretrained(checkpoint, device=device), **kwargs)
+    policy = E3FlowPolicy.from_pretrained(checkpoint, device=device)
+    policy.set_execution(**execution)
+    return run_episodes(policy, **kwargs)
 
 
 def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = None, record: int = 1,
              tilt_deg: float = 0.0, seed: int = EVAL_SEED, max_steps: int | None = None, workers: int = 1,
              checkpoint: str | Path | None = None, device: str | torch.device = "cpu",
-             seeds: list[int] | None = None) -> dict:
+             seeds: list[int] | None = None, execution: dict | None = None) -> dict:
     """The policy's chunks (``predict_action`` on the last ``n_obs_steps`` observations, ``n_action_steps``
     actions executed each) from seeds seed, seed + 1, ...; the latency is the median of what predict_action
     reports per chunk (its ``timing``). The first ``record`` episodes are written to ``out_dir`` as mp4.
@@ -118,6 +120,8 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
     config.json + model.safetensors) onto ``device`` with cpu_count // workers torch threads; the results are
     those of one process, in seed order. ``policy`` may be None when ``checkpoint`` is given. ``seeds``: an
     explicit list of episode seeds instead of seed .. seed + episodes - 1 (videos: its first ``record``).
+    ``execution``: E3FlowPolicy.set_execution's overrides (n_action_steps, num_inference_steps), applied to the
+    policy (also a given one) before the first episode; the summary names the values run.
     """
     limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
     out_dir = Path(out_dir) if out_dir is not None else None
@@ -131,11 +135,13 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
     common = dict(env_id=env_id, limit=limit, out_dir=out_dir, record_below=recorded, tilt_deg=tilt_deg,
                   first_seed=seed)
     workers = max(1, min(int(workers), episodes))
+    execution = {k: v for k, v in (execution or {}).items() if v is not None}
     if workers > 1:
         if checkpoint is None:
             raise ValueError("evaluate(workers > 1) needs checkpoint= (each worker process loads it)")
         threads = max(1, (os.cpu_count() or 1) // workers)
-        jobs = [(str(checkpoint), str(device), threads, dict(common, seeds=seeds[w::workers])) for w in range(workers)]
+        jobs = [(str(checkpoint), str(device), threads, execution, dict(common, seeds=seeds[w::workers]))
+                for w in range(workers)]
         with mp.get_context("spawn").Pool(workers) as pool:
             parts = pool.map(_worker, jobs)
         results = sorted((r for part, _ in parts for r in part), key=lambda r: r["seed"])
@@ -147,9 +153,12 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
             from e3flow.policy import E3FlowPolicy
 
             policy = E3FlowPolicy.from_pretrained(checkpoint, device=device)
+        if hasattr(policy, "set_execution"):
+            policy.set_execution(**execution)
         results, latencies = run_episodes(policy, seeds=seeds, **common)
     summary = summarise(results, latencies, getattr(REGISTERED_ENVS[env_id].cls, "STAGES", None))
-    summary = {"env_id": env_id, "episodes": episodes, "tilt_deg": tilt_deg, "workers": workers, **summary}
+    summary = {"env_id": env_id, "episodes": episodes, "tilt_deg": tilt_deg, "workers": workers, **execution,
+               **summary}
     if out_dir is not None:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -125,13 +125,14 @@ def test_workers_give_the_results_of_one_process(tmp_path):
     n = policy.normalizer  # fitted-looking statistics about the scene, so the actions land near the blocks
     n.pos_scale.fill_(0.08)
     policy.save_pretrained(tmp_path / "ckpt")
-    kw = dict(env_id="StackBlocks-v1", episodes=2, seed=EVAL_SEED + 2, record=1, max_steps=16, checkpoint=tmp_path / "ckpt")
+    kw = dict(env_id="StackBlocks-v1", episodes=2, seed=EVAL_SEED + 2, record=1, max_steps=16, checkpoint=tmp_path / "ckpt",
+              execution={"n_action_steps": 4})  # each worker applies it to the policy it loads
     t0 = time.monotonic()
     one = evaluate(None, out_dir=tmp_path / "one", **kw)
     t1 = time.monotonic()
     two = evaluate(None, out_dir=tmp_path / "two", workers=2, **kw)
     print(f"1 process {t1 - t0:.1f} s, 2 workers {time.monotonic() - t1:.1f} s")
-    assert two["workers"] == 2 and one["workers"] == 1
+    assert two["workers"] == 2 and one["workers"] == 1 and one["n_action_steps"] == two["n_action_steps"] == 4
     assert [r["seed"] for r in two["episodes_detail"]] == [EVAL_SEED + 2, EVAL_SEED + 3]
     assert two["episodes_detail"] == one["episodes_detail"]
     assert {k: v for k, v in two.items() if k not in ("workers", "latency_ms_per_chunk")} == \

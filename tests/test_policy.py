@@ -233,3 +233,23 @@ def test_wrist_image_is_centre_cropped_to_the_training_crop_at_inference():
                               full, atol=1e-4)
     with pytest.raises(ValueError, match="at least image_crop"):
         policy.predict_action(dict(obs, robot0_eye_in_hand_image=obs["robot0_eye_in_hand_image"][..., :60]))
+
+
+def test_set_execution_changes_how_the_policy_runs_not_what_it_learnt():
+    policy = randomise(tiny_policy())
+    obs = observation()
+    noise = torch.randn(2, policy.config.horizon, 10, generator=torch.Generator().manual_seed(3))
+    ten = policy.predict_action(obs, noise=noise)
+    policy.set_execution(n_action_steps=3)
+    three = policy.predict_action(obs, noise=noise)
+    assert three["action"].shape == (2, 3, 10)
+    assert torch.equal(three["action_pred"], ten["action_pred"])  # the same chunk, fewer of its steps executed
+    calls = []
+    predict = policy.network.predict
+    policy.network.predict = lambda *a: calls.append(1) or predict(*a)
+    policy.set_execution(num_inference_steps=2)
+    policy.predict_action(obs, noise=noise)
+    assert policy.config.n_action_steps == 3 and len(calls) == 2  # two network evaluations (RF-2), not ten
+    with pytest.raises(ValueError, match="exceeds horizon"):
+        policy.set_execution(n_action_steps=policy.config.horizon + 1)
+
