@@ -91,10 +91,18 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
             # the twin's own per-episode records of the poses its IK did not reach exactly (PiperTwinEnv)
             results.append({"seed": seed, "success": success, "steps": steps, "ik_failures": len(twin.ik_failures),
                             "steps_held": len(twin.ik_held), "steps_projected": len(twin.ik_projected),
+                            "steps_at_joint_limit": len(twin.ik_at_limit),
+                            "joints_at_limit": joint_counts(twin.ik_at_limit),
                             "stage": stages[stage] if stages else None})
     finally:
         env.close()
     return results, latencies
+
+
+def joint_counts(at_limit: list[tuple[int, tuple[int, ...]]]) -> dict[str, int]:
+    """The twin's (step, joints at a limit) records -> {"J1".."J6": steps with that joint at a limit}, nonzero only."""
+    counts = np.bincount([j for _, joints in at_limit for j in joints], minlength=6)
+    return {f"J{j + 1}": int(c) for j, c in enumerate(counts) if c}
 
 
 def _worker(job: tuple) -> tuple[list[dict], list[float]]:
@@ -178,5 +186,8 @@ def summarise(results: list[dict], latencies: list[float], stages: tuple[str, ..
             "latency_ms_per_chunk": float(np.median(latencies)) if latencies else None,
             "mean_ik_failures": mean("ik_failures"), "mean_steps_held": mean("steps_held"),
             "mean_steps_projected": mean("steps_projected"),
+            "mean_steps_at_joint_limit": mean("steps_at_joint_limit"),
+            "joints_at_limit": {f"J{j}": sum(r.get("joints_at_limit", {}).get(f"J{j}", 0) for r in results)
+                                for j in range(1, 7)},
             "stages": {name: sum(k >= i for k in reached) for i, name in enumerate(stages)} if stages else None,
             "episodes_detail": results}

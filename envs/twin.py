@@ -40,6 +40,7 @@ HEAD_K = np.array([[151.5, 0.0, 80.0], [0.0, 151.5, 60.0], [0.0, 0.0, 1.0]])
 HEAD_EYE, HEAD_TARGET = [0.95, 0.0, 0.6], [0.3, 0.0, 0.0]
 CONTROL_FREQ, SIM_FREQ = 10, 100
 TICKS_PER_SIM_STEP = round(1 / (SIM_FREQ * TICK))  # the deploy layer's 200 Hz ticks per physics step
+LIMIT_TOL = 1e-3  # rad: a joint this close to a limit counts as at it (the IK clamps to the limits exactly)
 
 
 def tilt_pose(tilt_deg: float) -> sapien.Pose:
@@ -117,6 +118,7 @@ class PiperTwinEnv(BaseEnv):
         self.ik_projected: list[int] = []  # steps whose pose was projected onto the nearest reachable one
         self.ik_projection_errors: list[tuple[float, float]] = []  # their (position m, rotation rad) misses
         self.ik_held: list[int] = []  # steps whose pose was too far off: the arm held its target
+        self.ik_at_limit: list[tuple[int, tuple[int, ...]]] = []  # (step, joints) of such poses that end at a limit
         self._initialize_objects(options)
 
     def _initialize_objects(self, options: dict):
@@ -142,6 +144,11 @@ class PiperTwinEnv(BaseEnv):
         self._joint_target = result.q[0]  # a held pose's is the previous target
         if status != "exact":
             self.ik_failures.append((step, result.message))
+            # a miss with a joint at its limit: the pose needs the joint further (e.g. J6's +-120 deg wrist turn)
+            lo, hi = self.ik.limits.numpy().T
+            at_limit = np.flatnonzero((self._joint_target <= lo + LIMIT_TOL) | (self._joint_target >= hi - LIMIT_TOL))
+            if len(at_limit):
+                self.ik_at_limit.append((step, tuple(int(j) for j in at_limit)))
         if status == "projected":
             self.ik_projected.append(step)
             self.ik_projection_errors.append((float(result.pos_err[0]), float(result.rot_err[0])))

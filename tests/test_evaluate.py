@@ -2,6 +2,7 @@
 worker processes (the same results as one process), and envs/seeds.py."""
 
 import json
+import math
 import time
 from types import SimpleNamespace
 
@@ -20,9 +21,11 @@ class PoseStandIn:
     """A cheap policy: every action is the TCP pose of the last observation (``offset`` m added), fingers open.
     An offset of a metre or more is out of the arm's reach: every such pose fails its IK and is held."""
 
-    def __init__(self, offset=(0.0, 0.0, 0.0), n_obs_steps=2, n_action_steps=4):
+    def __init__(self, offset=(0.0, 0.0, 0.0), n_obs_steps=2, n_action_steps=4, turn_deg=0.0):
         self.config = SimpleNamespace(n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
         self.offset = torch.tensor(offset)
+        c, s = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
+        self.turn = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # about the tool's z (J6's axis)
         self.resets = 0
 
     def eval(self):
@@ -33,7 +36,7 @@ class PoseStandIn:
 
     def predict_action(self, obs):
         p = obs["robot0_eef_pos"][0, -1].float() + self.offset
-        R = quat_xyzw_to_matrix(obs["robot0_eef_quat"][0, -1].float())
+        R = quat_xyzw_to_matrix(obs["robot0_eef_quat"][0, -1].float()) @ self.turn
         a = torch.cat([p, R[:, 0], R[:, 1], torch.tensor([FINGER_OPEN])])
         return {"action": a.expand(1, self.config.n_action_steps, 10).clone(), "timing": {"total_ms": 0.0}}
 
@@ -117,6 +120,16 @@ def test_evaluate_records_ik_failures_held_steps_and_stages(tmp_path):
     assert still["mean_episode_length"] == steps and still["latency_ms_per_chunk"] == 0.0
 
 
+def test_evaluate_counts_misses_at_a_joint_limit():
+    """A policy that keeps turning the wrist (the arm trails it: J6 reaches its +120 deg limit after ~36 steps), and
+    the poses past the limit are projected there (10 deg off, inside the 20 deg bound): counted as at a joint limit, J6 named."""
+    (r,) = evaluate(PoseStandIn(turn_deg=10.0, n_action_steps=1), "StackBlocks-v1", 1, None, record=0, max_steps=60)["episodes_detail"]
+    assert r["steps_at_joint_limit"] >= 10 and set(r["joints_at_limit"]) == {"J6"}
+    assert r["steps_at_joint_limit"] <= r["ik_failures"]
+    (still,) = evaluate(PoseStandIn(), "StackBlocks-v1", 1, None, record=0, max_steps=8)["episodes_detail"]
+    assert still["steps_at_joint_limit"] == 0 and still["joints_at_limit"] == {}
+
+
 def test_workers_give_the_results_of_one_process(tmp_path):
     from e3flow import E3FlowConfig, E3FlowPolicy
 
@@ -146,9 +159,13 @@ def test_workers_give_the_results_of_one_process(tmp_path):
 def test_summary_counts_stages_and_means():
     from envs.evaluate import summarise
 
-    rows = [dict(seed=s, success=st == "placed", steps=10, ik_failures=f, steps_held=h, steps_projected=0, stage=st)
-            for s, (st, f, h) in enumerate([("none", 4, 2), ("lifted", 0, 0), ("placed", 2, 0), ("grasped", 0, 0)])]
+    rows = [dict(seed=s, success=st == "placed", steps=10, ik_failures=f, steps_held=h, steps_projected=f - h,
+                 steps_at_joint_limit=j, joints_at_limit={"J6": j} if j else {}, stage=st)
+            for s, (st, f, h, j) in enumerate([("none", 4, 2, 1), ("lifted", 0, 0, 0), ("placed", 2, 0, 2),
+                                               ("grasped", 0, 0, 0)])]
     s = summarise(rows, [5.0, 7.0, 9.0], ("none", "reached", "grasped", "lifted", "placed"))
     assert s["stages"] == {"none": 4, "reached": 3, "grasped": 3, "lifted": 2, "placed": 1}
     assert (s["success_rate"], s["mean_ik_failures"], s["mean_steps_held"], s["latency_ms_per_chunk"]) == (0.25, 1.5, 0.5, 7.0)
     assert s["success_ci95"] == wilson_interval(1, 4)
+    assert (s["mean_steps_projected"], s["mean_steps_at_joint_limit"]) == (1.0, 0.75)
+    assert s["joints_at_limit"] == {"J1": 0, "J2": 0, "J3": 0, "J4": 0, "J5": 0, "J6": 3}
