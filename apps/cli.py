@@ -133,6 +133,8 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
                    help="executed steps per predicted chunk (default: the checkpoint's config)")
     p.add_argument("--inference-steps", type=int, default=None,
                    help="sampling steps per chunk (default: the checkpoint's config, e.g. RF 10)")
+    p.add_argument("--noise-scale", type=float, default=None,
+                   help="scale of the initial noise, 0-1 (a temperature; default: the checkpoint's config, 1)")
     p.add_argument("--training-seeds", action="store_true",
                    help="a fit check, not a success rate: the episodes of the run's first EPISODES training demos, "
                         "from their own collection seeds (default out: RUN/eval_training)")
@@ -155,7 +157,8 @@ def _eval(args: argparse.Namespace) -> int:
     summary = evaluate(None, TASK_ENVS[task], args.episodes, out, record=args.record, tilt_deg=args.tilt_deg,
                        max_steps=args.max_steps, workers=args.workers, checkpoint=folder,
                        device=resolve_device(args.device), seeds=seeds,
-                       execution=dict(n_action_steps=args.n_action_steps, num_inference_steps=args.inference_steps))
+                       execution=dict(n_action_steps=args.n_action_steps, num_inference_steps=args.inference_steps,
+                                      noise_scale=args.noise_scale))
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=2))
     return 0
 

@@ -27,6 +27,9 @@ class E3FlowConfig(DictConfig):
     """Generative method: 'rectified_flow', 'ddpm', 'ddim' (the SDP baseline), 'meanflow', 'alphaflow' (one-step)."""
     num_inference_steps: int | None = None
     """Sampling steps; None picks the method's default (RF 10, DDPM 100, DDIM 10, MeanFlow/alpha-Flow 1)."""
+    noise_scale: float = 1.0
+    """Scale of the initial sample x0 at inference (a temperature; training always draws N(0, I)): 1 samples the
+    learnt distribution, below 1 nearer its central chunk, 0 is deterministic."""
     prediction: str = "sample"
     """Rectified flow's network output: 'sample' (the clean action chunk; the velocity follows) or 'velocity'
     (generative.RectifiedFlow). The other methods predict what their papers do (DDPM/DDIM the noise)."""
@@ -59,6 +62,8 @@ class E3FlowConfig(DictConfig):
                              f" exceeds horizon ({self.horizon})")
         if self.image_crop is not None and self.image_crop < 8:
             raise ValueError(f"E3FlowConfig.image_crop must be None or >= 8 pixels, got {self.image_crop}")
+        if not 0.0 <= self.noise_scale <= 1.0:
+            raise ValueError(f"E3FlowConfig.noise_scale must be in [0, 1], got {self.noise_scale}")
         if self.num_inference_steps is not None and self.num_inference_steps < 1:
             raise ValueError("E3FlowConfig.num_inference_steps must be >= 1")
         if self.method in ("ddpm", "ddim") and self.steps > self.num_train_timesteps:

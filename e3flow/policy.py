@@ -199,7 +199,7 @@ class E3FlowPolicy(nn.Module):
         t1 = time.perf_counter()
         B, T = center.shape[0], self.config.horizon
         if noise is None:
-            noise = torch.randn(B, T, ACTION_DIM, device=center.device, dtype=center.dtype)
+            noise = self.config.noise_scale * torch.randn(B, T, ACTION_DIM, device=center.device, dtype=center.dtype)
         elif noise.shape != (B, T, ACTION_DIM):
             raise ValueError(f"noise must be (B, horizon, 10) = {(B, T, ACTION_DIM)}, got {tuple(noise.shape)}")
         x = self.method.sample(self._model(cond), noise, step_noise)
@@ -223,11 +223,12 @@ class E3FlowPolicy(nn.Module):
         cause = f"the policy's {culprit!r} holds NaN or inf" if culprit else "no weight is non-finite"
         raise ValueError(f"predict_action: the predicted {', '.join(parts)} is NaN or inf ({cause})")
 
-    def set_execution(self, n_action_steps: int | None = None, num_inference_steps: int | None = None) -> None:
-        """Change how the trained policy is executed, not what it learnt: the executed steps per chunk and the
-        sampling steps (None keeps the config's). Validated like the config (n_action_steps within the horizon)."""
-        changes = {k: v for k, v in (("n_action_steps", n_action_steps),
-                                     ("num_inference_steps", num_inference_steps)) if v is not None}
+    def set_execution(self, n_action_steps: int | None = None, num_inference_steps: int | None = None,
+                      noise_scale: float | None = None) -> None:
+        """Change how the trained policy is executed, not what it learnt: the executed steps per chunk, the
+        sampling steps and the initial noise's scale (None keeps the config's). Validated like the config."""
+        changes = {k: v for k, v in (("n_action_steps", n_action_steps), ("num_inference_steps", num_inference_steps),
+                                     ("noise_scale", noise_scale)) if v is not None}
         if changes:
             self.config = dataclasses.replace(self.config, **changes)
             self.method = make_method(self.config)  # the sampler holds its step count

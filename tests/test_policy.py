@@ -252,4 +252,10 @@ def test_set_execution_changes_how_the_policy_runs_not_what_it_learnt():
     assert policy.config.n_action_steps == 3 and len(calls) == 2  # two network evaluations (RF-2), not ten
     with pytest.raises(ValueError, match="exceeds horizon"):
         policy.set_execution(n_action_steps=policy.config.horizon + 1)
+    policy.set_execution(noise_scale=0.0)  # x0 = 0: the same chunk every time, whatever torch's RNG draws
+    torch.manual_seed(1)
+    first = policy.predict_action(obs)["action_pred"]
+    assert torch.equal(policy.predict_action(obs)["action_pred"], first)
+    with pytest.raises(ValueError, match="noise_scale"):
+        policy.set_execution(noise_scale=-0.5)
 
