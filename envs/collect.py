@@ -1,6 +1,7 @@
 """Collect scripted demonstrations on the twin tasks into a robomimic/MimicGen-layout hdf5 file.
 
     python envs/collect.py --task stack_blocks --num-demos 50 --out data/stack_blocks.hdf5 [--workers 2]
+        [--noise-pos 0.006 --noise-rot-deg 3]    # DART: the arm executes the expert's poses plus a drifting offset
 
 Episodes run from seeds S, S+1, ...; only successful ones are kept, the first ``--num-demos`` in seed order, so
 the file does not depend on ``--workers``. Each finished episode is saved at once under ``OUT.parts/``; an
@@ -36,6 +37,7 @@ from e3flow.demo_file import atomic_savez, check_output_path, output_lock, write
 from e3flow.errors import UserError, add_debug_argument, run_main
 from envs import TASK_ENVS as TASKS  # CLI task name -> registered ManiSkill env id (importing envs registers them)
 from envs.experts import EXPERTS, run_expert
+from envs.experts.noise import TAU_STEPS, ExecutionNoise
 from envs.tasks import TASKS_REVISION
 from envs.twin import CONTROL_FREQ, HEAD_EYE, HEAD_K, HEAD_SIZE, HEAD_TARGET, SIM_FREQ
 
@@ -53,15 +55,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="first episode seed (default: %(default)s)")
     p.add_argument("--workers", type=int, default=1, help="parallel worker processes (default: %(default)s)")
     p.add_argument("--tilt-deg", type=float, default=0.0, help="tilt the table about y (default: %(default)s)")
+    p.add_argument("--noise-pos", type=float, default=0.0,
+                   help="execution noise (DART): standard deviation of the drifting tcp offset, m (default: none)")
+    p.add_argument("--noise-rot-deg", type=float, default=0.0,
+                   help="execution noise: standard deviation of the drifting rotation offset, deg (default: none)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing OUT (the old file stays until the new one is complete)")
     add_debug_argument(p)
     return p
 
 
-def env_args(task: str, tilt_deg: float) -> dict:
-    """What a reader needs to rebuild the environment (robomimic's ``env_args``)."""
-    return {"env_name": TASKS[task], "task": task, "type": "maniskill_piper_twin", "format_version": FORMAT_VERSION,
+def env_args(task: str, tilt_deg: float, noise: dict | None = None) -> dict:
+    """What a reader needs to rebuild the environment (robomimic's ``env_args``), and the demos' execution noise
+    when there was any (``execution_noise``: pos_m, rot_deg, tau_steps; the actions are the expert's)."""
+    extra = {"execution_noise": noise} if noise else {}
+    return {**extra, "env_name": TASKS[task], "task": task, "type": "maniskill_piper_twin", "format_version": FORMAT_VERSION,
             "env_version": mani_skill.__version__, "tasks_revision": TASKS_REVISION,
             "env_kwargs": {"tilt_deg": tilt_deg, "action_mode": "pose", "control_freq": CONTROL_FREQ,
                            "sim_freq": SIM_FREQ, "robot": "piper",
@@ -73,12 +81,13 @@ def env_args(task: str, tilt_deg: float) -> dict:
 
 # ---- one episode (runs in worker processes) -------------------------------------------------------------------
 _ENV = None
+_NOISE: dict | None = None
 
 
-def _init_worker(env_id: str, tilt_deg: float) -> None:
-    global _ENV
+def _init_worker(env_id: str, tilt_deg: float, noise: dict | None) -> None:
+    global _ENV, _NOISE
     torch.set_num_threads(1)
-    _ENV = gym.make(env_id, tilt_deg=tilt_deg)
+    _ENV, _NOISE = gym.make(env_id, tilt_deg=tilt_deg), noise
 
 
 def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
@@ -90,7 +99,8 @@ def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
         for k in frames:
             frames[k].append(obs[k][0].numpy())
 
-    success, actions = run_expert(_ENV, seed, on_step=record)
+    perturb = ExecutionNoise(seed, _NOISE["pos_m"], _NOISE["rot_deg"], _NOISE["tau_steps"]) if _NOISE else None
+    success, actions = run_expert(_ENV, seed, on_step=record, perturb=perturb)
     path = Path(parts_dir) / f"seed_{seed:07d}.npz"
     if success:
         atomic_savez(path, success=True, actions=np.asarray(actions, np.float32),
@@ -104,7 +114,7 @@ def _episode(job: tuple[int, str]) -> tuple[int, bool, int]:
 def _parts_dir(args) -> Path:
     parts = args.out.with_name(args.out.name + ".parts")
     settings = {"task": args.task, "seed": args.seed, "tilt_deg": args.tilt_deg, "format_version": FORMAT_VERSION,
-                "tasks_revision": TASKS_REVISION}
+                "tasks_revision": TASKS_REVISION, "execution_noise": noise_settings(args)}
     meta = parts / "settings.json"
     if parts.exists() and meta.is_file():
         old = json.loads(meta.read_text())
@@ -114,6 +124,13 @@ def _parts_dir(args) -> Path:
     parts.mkdir(parents=True, exist_ok=True)
     meta.write_text(json.dumps(settings))
     return parts
+
+
+def noise_settings(args) -> dict | None:
+    """The --noise-* flags as env_args' ``execution_noise``, None without noise."""
+    if args.noise_pos == 0 and args.noise_rot_deg == 0:
+        return None
+    return {"pos_m": args.noise_pos, "rot_deg": args.noise_rot_deg, "tau_steps": TAU_STEPS}
 
 
 def _finished(parts: Path) -> dict[int, bool]:
@@ -140,7 +157,8 @@ def collect(args) -> dict:
     seeds = (s for s in itertools.count(args.seed) if s not in done)
     if len(kept(done)) < args.num_demos:
         ctx = mp.get_context("spawn")
-        with ctx.Pool(args.workers, initializer=_init_worker, initargs=(env_id, args.tilt_deg)) as pool:
+        with ctx.Pool(args.workers, initializer=_init_worker,
+                         initargs=(env_id, args.tilt_deg, noise_settings(args))) as pool:
             for seed, ok, _ in pool.imap(_episode, ((s, str(parts)) for s in seeds)):
                 done[seed] = ok
                 bar.update(int(ok))
@@ -156,7 +174,7 @@ def collect(args) -> dict:
     # attempts = every seed up to the last kept one (later seeds may have run in parallel; they do not count)
     attempts = sum(1 for s in done if s <= chosen[-1])
     episodes = [({"seed": s}, parts / f"seed_{s:07d}.npz") for s in chosen]
-    write_dataset(args.out, episodes, attempts, env_args(args.task, args.tilt_deg))
+    write_dataset(args.out, episodes, attempts, env_args(args.task, args.tilt_deg, noise_settings(args)))
     shutil.rmtree(parts)
     summary = {"out": str(args.out), "demos": len(chosen), "attempts": attempts,
                "success_rate": len(chosen) / attempts}
@@ -168,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.num_demos < 1 or args.workers < 1:
         raise UserError(f"--num-demos and --workers must be >= 1, got {args.num_demos} and {args.workers}")
+    if args.noise_pos < 0 or args.noise_rot_deg < 0:
+        raise UserError(f"--noise-pos {args.noise_pos} and --noise-rot-deg {args.noise_rot_deg} must be >= 0")
     if args.seed < 0:  # numpy's seeds are unsigned
         raise UserError(f"--seed must be >= 0, got {args.seed}")
     check_output_path(args.out)

@@ -17,6 +17,7 @@ import envs  # noqa: F401
 from e3flow.errors import run_main
 from envs.collect import main as collect_main
 from envs.collect import output_lock
+from envs.experts.noise import ExecutionNoise
 from envs.tasks import TASKS_REVISION
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,6 +126,32 @@ def test_other_tasks_collect_and_replay(tmp_path, task, env_id, seed):
             arr = f["data/demo_0/obs"][key]
             assert arr.shape[1:] == shape and arr.dtype == dtype, key
         assert replay_succeeds(env_id, f["data/demo_1"])
+
+
+def test_execution_noise_moves_the_arm_off_the_expert_path_and_records_the_experts_actions(tmp_path):
+    out = tmp_path / "noisy.hdf5"
+    res = collect(out, "--noise-pos", "0.006", "--noise-rot-deg", "3", task="storing_toys", seed=1)
+    assert res.returncode == 0, res.stderr[-3000:]
+    with h5py.File(out) as f:
+        noise = json.loads(f["data"].attrs["env_args"])["execution_noise"]
+        assert noise["pos_m"] == 0.006 and noise["rot_deg"] == 3.0
+        demo = f["data/demo_0"]
+        seed, actions, eef = int(demo.attrs["seed"]), demo["actions"][:], demo["obs/robot0_eef_pos"][:]
+    env = gym.make("StoringToys-v1")
+    try:
+        def eef_path(perturb):
+            obs, _ = env.reset(seed=seed)
+            path = [obs["robot0_eef_pos"][0].numpy()]
+            for a in actions[:-1]:
+                obs, *_ = env.step(perturb(a))
+                path.append(obs["robot0_eef_pos"][0].numpy())
+            return np.array(path)
+        # the file's observations are the noisy execution of its actions, which are the expert's (not executed as such)
+        np.testing.assert_allclose(eef_path(ExecutionNoise(seed, noise["pos_m"], noise["rot_deg"], noise["tau_steps"])),
+                                   eef, atol=1e-5)
+        assert np.abs(eef_path(lambda a: a) - eef).max() > 0.003
+    finally:
+        env.close()
 
 
 def test_mistyped_task_and_unwritable_path_are_refused_before_work(tmp_path):

@@ -9,10 +9,12 @@ import pytest
 
 import envs  # noqa: F401
 from envs.experts.geometry import align_axis, align_to, angle_deg, frame, rotation, turn_towards
+from envs.experts.noise import ExecutionNoise
 from envs.experts.grasps import GRASP_LEAN_DEG, lying_grasp, on_board
 from envs.experts.planner import Planner
 from envs.experts.skills import faces_down
 from envs.experts.storing_toys import toy_grasp
+from contract.actions import matrix_to_action
 from contract.rotations import rot_z
 from envs.tasks.common import actor_matrix, against_stop, set_actor
 from envs.tasks.stack_blocks import StackBlocksEnv
@@ -137,3 +139,21 @@ def test_the_toy_is_closed_on_along_its_body_where_across_runs_down_a_steep_boar
             assert joints is not None and angle_deg(approach @ up) <= GRASP_LEAN_DEG + 1e-6
     finally:
         env.close()
+
+
+def test_execution_noise_drifts_with_the_stated_spread_and_leaves_the_fingers():
+    action = matrix_to_action(np.eye(4), 0.02).astype(np.float32)
+    noise = ExecutionNoise(7, pos_sigma=0.006, rot_sigma_deg=3.0, tau=5.0)
+    executed = np.array([noise(action) for _ in range(20000)])
+    offsets = executed[:, :3] - action[:3]
+    assert np.allclose(offsets.std(0), 0.006, rtol=0.1) and np.all(executed[:, 9] == action[9])
+    lag1 = [np.corrcoef(offsets[:-1, k], offsets[1:, k])[0, 1] for k in range(3)]
+    assert np.allclose(lag1, math.exp(-1 / 5.0), atol=0.03)  # a drift (Ornstein-Uhlenbeck), not white noise
+    angles = np.degrees(np.arccos(np.clip(executed[:, 3], -1, 1)))  # column 1 against x: rotated by the offset
+    assert 1.0 < angles.std() < 6.0
+    again = ExecutionNoise(7, 0.006, 3.0, 5.0)
+    np.testing.assert_array_equal(again(action), executed[0])  # seeded: the same file with any number of workers
+    np.testing.assert_allclose(ExecutionNoise(7, 0.0, 0.0)(action), action, atol=1e-7)
+    with pytest.raises(ValueError, match="pos_sigma"):
+        ExecutionNoise(0, -0.001, 0.0)
+

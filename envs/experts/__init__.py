@@ -23,16 +23,17 @@ EXPERTS = {"StackBlocks-v1": stack_blocks_expert, "StoringToys-v1": storing_toys
            "BottlePlace-v1": bottle_place_expert, "Assembly-v1": assembly_expert}
 
 
-def run_expert(env, seed: int, on_step=None) -> tuple[bool, list[np.ndarray]]:
-    """Reset with ``seed``, follow the task's expert; returns (success, actions (10,) each).
-    ``on_step(obs, action)`` is called before each step."""
+def run_expert(env, seed: int, on_step=None, perturb=None) -> tuple[bool, list[np.ndarray]]:
+    """Reset with ``seed``, follow the task's expert; returns (success, the expert's actions (10,) each).
+    ``on_step(obs, action)`` is called before each step; ``perturb(action)`` (e.g. noise.ExecutionNoise) gives the
+    action executed instead of the expert's (the returned actions stay the expert's)."""
     obs, _ = env.reset(seed=seed)
     expert = EXPERTS[env.unwrapped.spec.id](env)
     actions, success = [], False
     for action in expert:
         if on_step is not None:
             on_step(obs, action)
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action if perturb is None else perturb(action))
         actions.append(action)
         success = bool(info["success"][0])
         if success or bool(truncated):
