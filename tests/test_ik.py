@@ -129,25 +129,3 @@ def test_a_pose_only_reachable_past_a_joint_limit_is_projected_inside_the_limits
     assert res.status == ("projected",)
     assert np.all(res.q >= lo) and np.all(res.q <= hi) and res.q[0, 5] == pytest.approx(hi[5])
     assert res.pos_err[0] < 0.005 and np.radians(3) < res.rot_err[0] < 0.15
-
-
-def test_a_half_turn_about_the_approach_axis_is_taken_with_the_mirrored_fingers():
-    """The pose the arm is at, turned 170 deg about the tcp's z: J6 would turn 2.97 rad (past its 2.09 limit from
-    the ready pose's 0); the mirrored grasp is the current pose turned -10 deg, one small J6 step, exact."""
-    ik = PiperIK()
-    T = ik.forward(READY_QPOS)
-    c, s = np.cos(np.radians(170)), np.sin(np.radians(170))
-    turn = np.eye(4)
-    turn[:2, :2] = [[c, -s], [s, c]]
-    res = ik.solve_nearest((T @ turn)[None], READY_QPOS)
-    assert res.status == ("exact",) and abs(res.q[0, 5] - READY_QPOS[5] + np.radians(10)) < 0.02
-    assert np.abs(np.delete(res.q[0] - READY_QPOS, 5)).max() < 0.02
-    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
-    np.testing.assert_allclose(ik.forward(res.q[0]), T @ turn @ flip, atol=2e-3)  # the mirrored pose, reached
-    plain = PiperIK(mirror_fingers=False).solve_nearest((T @ turn)[None], READY_QPOS)
-    assert plain.status != ("exact",) or abs(plain.q[0, 5] - READY_QPOS[5]) > 2.0  # the long way round, or not at all
-    # a chunk that stays on one side is left as it is: a quarter turn less a little is not mirrored
-    c, s = np.cos(np.radians(80)), np.sin(np.radians(80))
-    turn[:2, :2] = [[c, -s], [s, c]]
-    res = ik.solve_nearest((T @ turn)[None], READY_QPOS)
-    assert res.status == ("exact",) and abs(res.q[0, 5] - READY_QPOS[5] - np.radians(80)) < 0.02

@@ -8,9 +8,6 @@ Every waypoint starts from the current joints (one batched solve); a pose that s
 the previous pose's solution and from the ready pose. Solutions stay inside the joint limits, and the chunk is
 rejected when consecutive waypoints jump further than ``max_step`` (a branch flip).
 
-Mirrored fingers (:meth:`PiperIK.solve_nearest`, ``mirror_fingers``): a pose more than a quarter turn from the previous
-one about its approach axis is taken half a turn round, which grips alike (the fingers are mirror images).
-
 Imperfect poses (the twin and the real arm follow the same rule, :meth:`PiperIK.solve_nearest`): a pose the exact
 solve misses is *projected* onto the nearest reachable pose (the solver's closest miss over its seeds, refined by a
 few Levenberg-Marquardt steps in the bound's metric) when that is within ``PROJECT_POS`` / ``PROJECT_ROT`` of the
@@ -80,7 +77,7 @@ class PiperFK:
 
 class PiperIK:
     def __init__(self, pos_tolerance: float = 5e-4, rot_tolerance: float = np.radians(0.3),
-                 max_step: float = 0.6, max_iterations: int = 60, lr: float = 1.0, mirror_fingers: bool = True):
+                 max_step: float = 0.6, max_iterations: int = 60, lr: float = 1.0):
         self.chain = pk.build_serial_chain_from_urdf(URDF.read_bytes(), "tcp").to(dtype=torch.float64)
         self.limits = torch.tensor(self.chain.get_joint_limits(), dtype=torch.float64).T  # (6, 2)
         self.pos_tolerance, self.rot_tolerance, self.max_step = pos_tolerance, rot_tolerance, max_step
@@ -88,7 +85,6 @@ class PiperIK:
         self.lr = lr  # full Gauss-Newton steps: twice as fast as 0.5 from a warm start (benchmarks/deploy_timing.py)
         self._atlas = None
         self.patience = 2  # iterations without improvement before solve_nearest's solves stop
-        self.mirror_fingers = mirror_fingers  # solve_nearest: a pose and its half turn about the tcp's z grip alike
 
     def nearby_seeds(self, T_goal: np.ndarray, k: int = 8) -> np.ndarray:
         """(k, 6) joint vectors whose TCP poses are nearest to T_goal (4, 4), from a fixed atlas of random joint
@@ -162,8 +158,6 @@ class PiperIK:
         """
         T = pose_matrices(poses)
         prev = np.asarray(q_seed, float).reshape(6)
-        if self.mirror_fingers:
-            T = self.nearer_mirror(T, self.forward(prev)[:3, :3])
         # Both solves stop once no seed improves (an unreachable pose stalls within ~10 iterations; 60 without
         # the stop cost 130 ms a pose here); a reachable pose stopped early is at worst projected, a mm off.
         q, pos_err, rot_err = self._solve(T, prev[None], nearest_to=prev, any_converged=True, no_improvement="all")
@@ -202,22 +196,6 @@ class PiperIK:
         message = "ok" if ok else (f"pose {k} of {len(q)} is unreachable: {status[k]}, the executed joints miss it "
                                    f"by {pos_err[k] * 1000:.1f} mm and {np.degrees(rot_err[k]):.2f} deg")
         return IKResult(q, pos_err, rot_err, ok, message, tuple(status))
-
-    @staticmethod
-    def nearer_mirror(T: torch.Tensor, R_start: np.ndarray) -> torch.Tensor:
-        """Poses (n, 4, 4), each as given or turned half a turn about its own z (the approach axis), whichever
-        rotation is nearer to the previous pose's (the first's to ``R_start`` (3, 3), the current tcp rotation).
-        The PIPER's two fingers are mirror images, so both grip alike; without this a policy that samples the
-        other of the two equivalent grasps from one chunk to the next turns the wrist by half a turn, into J6's
-        +-120 deg limit (the wrist camera then looks from the other side, as in the demos that grasp that way)."""
-        flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0], dtype=T.dtype))  # half a turn about z
-        out, R_prev = T.clone(), torch.as_tensor(R_start, dtype=T.dtype)
-        for k in range(len(T)):
-            # trace(R_prev^T R) grows as the angle between the rotations shrinks
-            if torch.trace(R_prev.T @ (T[k] @ flip)[:3, :3]) > torch.trace(R_prev.T @ T[k, :3, :3]):
-                out[k] = T[k] @ flip
-            R_prev = out[k, :3, :3]
-        return out
 
     def _refine(self, q: np.ndarray, T_goal: np.ndarray, max_pos: float, max_rot: float, iterations: int = 15):
         """Joints (6,) -> joints nearer to T_goal (4, 4) in the bound's metric |pos / max_pos, rot / max_rot|
