@@ -227,8 +227,8 @@ class E3FlowPolicy(nn.Module):
                       noise_scale: float | None = None) -> None:
         """Change how the trained policy is executed, not what it learnt: the executed steps per chunk, the
         sampling steps and the initial noise's scale (None keeps the config's). Validated like the config."""
-        changes = {k: v for k, v in (("n_action_steps", n_action_steps), ("num_inference_steps", num_inference_steps),
-                                     ("noise_scale", noise_scale)) if v is not None}
+        given = dict(n_action_steps=n_action_steps, num_inference_steps=num_inference_steps, noise_scale=noise_scale)
+        changes = {k: v for k, v in given.items() if v is not None}
         if changes:
             self.config = dataclasses.replace(self.config, **changes)
             self.method = make_method(self.config)  # the sampler holds its step count

@@ -128,8 +128,8 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
     config.json + model.safetensors) onto ``device`` with cpu_count // workers torch threads; the results are
     those of one process, in seed order. ``policy`` may be None when ``checkpoint`` is given. ``seeds``: an
     explicit list of episode seeds instead of seed .. seed + episodes - 1 (videos: its first ``record``).
-    ``execution``: E3FlowPolicy.set_execution's overrides (n_action_steps, num_inference_steps), applied to the
-    policy (also a given one) before the first episode; the summary names the values run.
+    ``execution``: E3FlowPolicy.set_execution's overrides (n_action_steps, num_inference_steps, noise_scale; None
+    values ignored), applied to the policy (also a given one) before the first episode; the summary names them.
     """
     limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
     out_dir = Path(out_dir) if out_dir is not None else None
@@ -161,7 +161,7 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
             from e3flow.policy import E3FlowPolicy
 
             policy = E3FlowPolicy.from_pretrained(checkpoint, device=device)
-        if hasattr(policy, "set_execution"):
+        if execution:  # a stand-in policy without set_execution fails here, not silently
             policy.set_execution(**execution)
         results, latencies = run_episodes(policy, seeds=seeds, **common)
     summary = summarise(results, latencies, getattr(REGISTERED_ENVS[env_id].cls, "STAGES", None))
@@ -187,7 +187,7 @@ def summarise(results: list[dict], latencies: list[float], stages: tuple[str, ..
             "mean_ik_failures": mean("ik_failures"), "mean_steps_held": mean("steps_held"),
             "mean_steps_projected": mean("steps_projected"),
             "mean_steps_at_joint_limit": mean("steps_at_joint_limit"),
-            "joints_at_limit": {f"J{j}": sum(r.get("joints_at_limit", {}).get(f"J{j}", 0) for r in results)
+            "joints_at_limit": {f"J{j}": sum(r["joints_at_limit"].get(f"J{j}", 0) for r in results)
                                 for j in range(1, 7)},
             "stages": {name: sum(k >= i for k in reached) for i, name in enumerate(stages)} if stages else None,
             "episodes_detail": results}
