@@ -129,3 +129,18 @@ def test_a_pose_only_reachable_past_a_joint_limit_is_projected_inside_the_limits
     assert res.status == ("projected",)
     assert np.all(res.q >= lo) and np.all(res.q <= hi) and res.q[0, 5] == pytest.approx(hi[5])
     assert res.pos_err[0] < 0.005 and np.radians(3) < res.rot_err[0] < 0.15
+
+
+def test_a_pose_reachable_only_by_a_jump_is_held_not_labelled_exact():
+    """The wrist turned 80 deg in one policy step: the solver converges, but only 1.4 rad from the previous waypoint
+    (more than max_step), so the rule holds. It came back "exact" and was executed while np.nan_to_num turned the
+    "no candidate" score inf into the largest finite float."""
+    ik = PiperIK()
+    q_far = READY_QPOS.copy()
+    q_far[5] += np.radians(80)
+    T = ik.forward(q_far)
+    assert ik.solve(T[None], q_far).ok  # reachable
+    res = ik.solve_nearest(T[None], READY_QPOS)
+    assert res.status == ("held",) and not res.ok, res.status
+    np.testing.assert_array_equal(res.q[0], READY_QPOS)
+    assert res.rot_err[0] == pytest.approx(np.radians(80), abs=1e-3)  # the held joints' miss, measured against the pose

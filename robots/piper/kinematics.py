@@ -173,7 +173,7 @@ class PiperIK:
                 miss = np.maximum(pos_c / max_pos, rot_c / max_rot)  # 1 = on the bound
                 # within the step limit: converged nearest to prev, else the smallest miss
                 score = np.where(self._converged(pos_c, rot_c), step - 1e3, miss)
-                score = np.nan_to_num(np.where(step <= self.max_step, score, np.inf), nan=np.inf)
+                score = np.where((step <= self.max_step) & np.isfinite(score), score, np.inf)  # nan_to_num made inf finite
                 i = int(score.argmin())
                 qk, pos_k, rot_k = cand[i], pos_c[i], rot_c[i]
                 if score[i] >= 0 and score[i] <= 2.0:  # a miss: the solver's last iterate, refined to the nearest
@@ -181,9 +181,10 @@ class PiperIK:
                     if np.abs(qr - prev).max() <= self.max_step:
                         qk = qr
                         pos_k, rot_k = (e[0] for e in self.pose_error(qk[None], T[k:k + 1].numpy()))
-                if score[i] < -1e2 or self._converged(pos_k, rot_k):
+                jump = not np.isfinite(score[i])  # every candidate is a jump (a wrist turn, a branch flip): held
+                if not jump and (score[i] < -1e2 or self._converged(pos_k, rot_k)):
                     status.append("exact")
-                elif pos_k <= max_pos and rot_k <= max_rot:
+                elif not jump and pos_k <= max_pos and rot_k <= max_rot:
                     status.append("projected")
                 else:
                     status.append("held")
