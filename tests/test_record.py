@@ -273,8 +273,10 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys):
 
 def test_sigint_mid_episode_leaves_a_readable_file_with_the_finished_episodes(tmp_path):
     out = tmp_path / "real.hdf5"
-    proc = subprocess.Popen([sys.executable, "deploy/record.py", "--task", "stack_blocks", "--dry-run", "--out",
-                             str(out)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+    # -X faulthandler: a hang after the interrupt is answered with SIGABRT, which dumps every thread's stack into
+    # the failure message (the hang is rare and has not been reproduced on its own)
+    proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "deploy/record.py", "--task", "stack_blocks",
+                             "--dry-run", "--out", str(out)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, bufsize=1)
     lines = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
@@ -299,7 +301,12 @@ def test_sigint_mid_episode_leaves_a_readable_file_with_the_finished_episodes(tm
         send("s\n")
         wait_for("episode 1 |")
         proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=60)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGABRT)
+            time.sleep(5)
+            pytest.fail("no exit 60 s after SIGINT; the threads' stacks:\n" + "".join(lines)[-8000:])
         stdout = proc.stdout.read()
         reader.join(timeout=10)
     finally:
