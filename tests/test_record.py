@@ -271,13 +271,20 @@ def test_bad_input_is_a_one_line_error(tmp_path, capsys):
                                                         "--num-demos", "0")
 
 
+def default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
 def test_sigint_mid_episode_leaves_a_readable_file_with_the_finished_episodes(tmp_path):
     out = tmp_path / "real.hdf5"
-    # -X faulthandler: a hang after the interrupt is answered with SIGABRT, which dumps every thread's stack into
-    # the failure message (the hang is rare and has not been reproduced on its own)
+    # Ctrl-C at a terminal reaches a process whose SIGINT is at its default and unblocked; in the full suite the
+    # child ignored it (an earlier test leaves SIGINT ignored or blocked in this process, and exec keeps both):
+    # reset both in the child. -X faulthandler: a hang is answered with SIGABRT, which dumps every thread's stack.
     proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "deploy/record.py", "--task", "stack_blocks",
                              "--dry-run", "--out", str(out)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, bufsize=1)
+                            stderr=subprocess.PIPE, text=True, bufsize=1,
+                            preexec_fn=default_sigint)
     lines = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stderr.readline, "")), daemon=True)
     reader.start()
