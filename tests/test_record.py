@@ -278,9 +278,10 @@ def default_sigint() -> None:
 
 def test_sigint_mid_episode_leaves_a_readable_file_with_the_finished_episodes(tmp_path):
     out = tmp_path / "real.hdf5"
-    # Ctrl-C at a terminal reaches a process whose SIGINT is at its default and unblocked; in the full suite the
-    # child ignored it (an earlier test leaves SIGINT ignored or blocked in this process, and exec keeps both):
-    # reset both in the child. -X faulthandler: a hang is answered with SIGABRT, which dumps every thread's stack.
+    # Ctrl-C at a terminal reaches a process whose SIGINT is at its default and unblocked. A test run started in
+    # the background (`cmd &` in a script) inherits SIGINT ignored, and exec keeps that, so the child would record
+    # on: reset it in the child, as a terminal would find it. -X faulthandler: a hang is answered with SIGABRT,
+    # which dumps every thread's stack.
     proc = subprocess.Popen([sys.executable, "-X", "faulthandler", "deploy/record.py", "--task", "stack_blocks",
                              "--dry-run", "--out", str(out)], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, bufsize=1,

@@ -173,7 +173,8 @@ class PiperIK:
                 miss = np.maximum(pos_c / max_pos, rot_c / max_rot)  # 1 = on the bound
                 # within the step limit: converged nearest to prev, else the smallest miss
                 score = np.where(self._converged(pos_c, rot_c), step - 1e3, miss)
-                score = np.where((step <= self.max_step) & np.isfinite(score), score, np.inf)  # nan_to_num made inf finite
+                # failed solves and jumps rank last
+                score = np.where((step <= self.max_step) & np.isfinite(score), score, np.inf)
                 i = int(score.argmin())
                 qk, pos_k, rot_k = cand[i], pos_c[i], rot_c[i]
                 if score[i] >= 0 and score[i] <= 2.0:  # a miss: the solver's last iterate, refined to the nearest
