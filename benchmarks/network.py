@@ -51,7 +51,7 @@ def observation(cfg: NetworkConfig, n_points: int = 1024):
     return dict(point_cloud=torch.cat([torch.randn(1, To, n_points, 3) * 0.3, torch.rand(1, To, n_points, 3)], -1),
                 image=torch.rand(1, To, 3, 84, 84) * 2 - 1, eef_pos=torch.zeros(1, To, 3),
                 eef_rot=quat_xyzw_to_matrix(torch.randn(1, To, 4)), gripper=torch.rand(1, To, 2),
-                center=torch.zeros(1, 3))
+                center=torch.zeros(1, 3), base_pos=torch.tensor([[-1.0, 0.0, -0.5]]))
 
 
 def main() -> None:

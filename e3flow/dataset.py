@@ -18,7 +18,8 @@ opened once in each process that reads (a DataLoader worker opens its own, never
 Point graphs (``point_graph``, a function of centred positions (B, N, 3) -> (B, G) integers, e.g. the encoder's
 ``first_level_graph``): computed once per frame at loading, for each of the To centres a frame is seen from (the
 gripper of that frame or of a later one in the window), and returned as "point_graph" (To, G). They depend only on
-distances to the gripper, which the yaw augmentation about it keeps, so they hold for the augmented cloud too.
+distances to the gripper, which the augmentation (a rigid rotation of the whole scene) keeps, so they hold for the
+augmented cloud too.
 """
 
 from __future__ import annotations
@@ -213,18 +214,19 @@ class DemoDataset(torch.utils.data.Dataset):
         return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
 
     def _augment(self, s: dict, image: np.ndarray, rng: np.random.Generator):
-        """Rotation about the current gripper (yaw about world z), applied to cloud, proprio and actions alike;
-        a random crop (crop x crop pixels, no resizing) of the wrist image: the policy centre-crops every larger
-        image to the same size (E3FlowConfig.image_crop), so the image scale is the same at training and test."""
+        """Yaw about the robot base (world z through the origin, the base: envs/twin.py), applied to cloud, proprio
+        and actions alike, as if the scene stood elsewhere around the robot: the base stays where the policy
+        takes it to be (Normalizer.observation); a random crop (crop x crop pixels, no resizing) of the wrist
+        image: the policy centre-crops every larger image to the same size (E3FlowConfig.image_crop), so the
+        image scale is the same at training and test."""
         R = _rot_z(rng.uniform(-self.max_yaw, self.max_yaw))
-        c = s["robot0_eef_pos"][-1].copy()
-        s["point_cloud"][..., :3] = (s["point_cloud"][..., :3] - c) @ R.T + c
-        s["robot0_eef_pos"] = (s["robot0_eef_pos"] - c) @ R.T + c
+        s["point_cloud"][..., :3] = s["point_cloud"][..., :3] @ R.T
+        s["robot0_eef_pos"] = s["robot0_eef_pos"] @ R.T
         half = math.atan2(R[1, 0], R[0, 0]) / 2
         qz = np.array([0, 0, math.sin(half), math.cos(half)], np.float32)
         s["robot0_eef_quat"] = _quat_mul_xyzw(np.broadcast_to(qz, s["robot0_eef_quat"].shape), s["robot0_eef_quat"])
         a = s["action"]
-        a[:, :3] = (a[:, :3] - c) @ R.T + c
+        a[:, :3] = a[:, :3] @ R.T
         a[:, 3:6] = a[:, 3:6] @ R.T
         a[:, 6:9] = a[:, 6:9] @ R.T
         H, W = image.shape[1:3]

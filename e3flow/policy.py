@@ -97,7 +97,8 @@ class Normalizer(nn.Module):
         out = dict(point_cloud=xyz, image=image, eef_pos=(eef - center[:, None]) / self.pos_scale,
                    eef_rot=quat_xyzw_to_matrix(obs["robot0_eef_quat"]),
                    gripper=self._affine("gripper", obs["robot0_gripper_qpos"]),
-                   center=torch.zeros_like(center))
+                   center=torch.zeros_like(center),
+                   base_pos=(base_position(obs) - center) / self.pos_scale)
         if "head_image" in obs:  # DP's head camera, [0, 1] -> [-1, 1] (a fixed map: no statistics to fit or save)
             out["head_image"] = obs["head_image"] * 2 - 1
         return out, center
@@ -111,6 +112,15 @@ class Normalizer(nn.Module):
         return torch.cat([pos, gram_schmidt(x[..., 3:9]), self._affine("action_gripper", x[..., 9:], inverse=True)], -1)
 
 
+def base_position(obs: dict) -> torch.Tensor:
+    """The robot base's position (B, 3): the optional input "robot0_base_pos" (B, To, 3), else the world origin,
+    which is the base in every observation here (envs/twin.py's frames; the rig's calibration is in the base
+    frame, deploy/cameras.py)."""
+    if "robot0_base_pos" in obs:
+        return obs["robot0_base_pos"][:, -1]
+    return torch.zeros_like(obs["robot0_eef_pos"][:, -1])
+
+
 def validate_observation(obs: dict, cfg: E3FlowConfig, needs_image: bool) -> None:
     """Clear errors for missing keys, wrong shapes, NaNs and empty clouds, naming the key."""
     To = cfg.n_obs_steps
@@ -120,6 +130,8 @@ def validate_observation(obs: dict, cfg: E3FlowConfig, needs_image: bool) -> Non
     # DP's head camera (NetworkConfig.head_image): required by that network, checked wherever it is given to "dp"
     if cfg.network.architecture == "dp" and (cfg.network.head_image or "head_image" in obs):
         expected["head_image"] = (3, None, None)
+    if "robot0_base_pos" in obs:
+        expected["robot0_base_pos"] = (3,)
     B = None
     for key, tail in expected.items():
         if key not in obs:

@@ -206,6 +206,10 @@ def test_proprio_and_actions_rotate_as_vectors():
     R = o3.rand_matrix()
     x = proprio_to_irreps(pos, rot, grip, LMAX)
     assert rel_err(proprio_to_irreps(pos @ R.T, R @ rot, grip, LMAX), D(R) @ x) < TOL
+    base = torch.randn(5, 3)
+    xb = proprio_to_irreps(pos, rot, grip, LMAX, base)
+    assert xb.shape[-1] == x.shape[-1] + 1 and torch.equal(xb[..., :-1], x)
+    assert rel_err(proprio_to_irreps(pos @ R.T, R @ rot, grip, LMAX, base @ R.T), D(R) @ xb) < TOL
     a = torch.randn(5, 16, 10)
     assert torch.equal(irreps_to_action(action_to_irreps(a, LMAX)), a)
     a_rot = torch.cat([(a[..., :9].unflatten(-1, (3, 3)) @ R.T).flatten(-2), a[..., 9:]], -1)
@@ -260,7 +264,8 @@ def random_observation(B=2, To=2, N=80):
     q = torch.randn(B, To, 4)
     return dict(point_cloud=torch.cat([torch.randn(B, To, N, 3), torch.rand(B, To, N, 3)], -1),
                 image=torch.rand(B, To, 3, 84, 84) * 2 - 1, eef_pos=torch.randn(B, To, 3) * 0.1,
-                eef_rot=quat_xyzw_to_matrix(q), gripper=torch.rand(B, To, 2), center=torch.randn(B, 3) * 0.1)
+                eef_rot=quat_xyzw_to_matrix(q), gripper=torch.rand(B, To, 2), center=torch.randn(B, 3) * 0.1,
+                base_pos=torch.randn(B, 3))
 
 
 @pytest.mark.parametrize("fusion", ["fem", "cat", "none"])
@@ -273,8 +278,21 @@ def test_whole_network_equivariant(fusion):
         R = o3.rand_matrix()
         c = obs["center"]
         rot = dict(obs, point_cloud=rotate_cloud(obs["point_cloud"].flatten(1, 2), c, R).unflatten(1, (2, 80)),
-                   eef_pos=(obs["eef_pos"] - c[:, None]) @ R.T + c[:, None], eef_rot=R @ obs["eef_rot"])
+                   eef_pos=(obs["eef_pos"] - c[:, None]) @ R.T + c[:, None], eef_rot=R @ obs["eef_rot"],
+                   base_pos=(obs["base_pos"] - c) @ R.T + c)
         assert rel_err(net.denoise(D(R) @ x, t, net.encode(**rot)), D(R) @ v) < TOL
+
+
+def test_condition_sees_the_robot_base_when_configured():
+    obs = random_observation()
+    net = randomise(E3FlowNetwork(tiny_config()))
+    moved = dict(obs, base_pos=obs["base_pos"] + torch.tensor([0.3, -0.2, 0.0]))
+    assert (net.encode(**moved) - net.encode(**obs)).abs().max() > 1e-3  # the base's position reaches the condition
+    with pytest.raises(ValueError, match="base_pos"):
+        net.encode(**dict(obs, base_pos=None))
+    blind = randomise(E3FlowNetwork(tiny_config(base_position=False)))
+    assert blind.cond_channels == net.cond_channels - 2  # one channel per observation step
+    assert torch.equal(blind.encode(**moved), blind.encode(**obs))
 
 
 def test_presets_shapes_and_sizes(capsys):

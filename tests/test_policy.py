@@ -43,8 +43,10 @@ def randomise(policy, seed=0):
 
 
 def transform_scene(obs, R, t):
-    """Rotate about the world origin by R and translate by t: clouds, eef poses; colour, images, gripper fixed."""
+    """Rotate about the world origin by R and translate by t: clouds, eef poses, the robot base (at the origin
+    before); colour, images, gripper fixed."""
     out = dict(obs)
+    out["robot0_base_pos"] = t.expand_as(obs["robot0_eef_pos"]).clone()
     c = obs["point_cloud"]
     out["point_cloud"] = torch.cat([c[..., :3] @ R.T + t, c[..., 3:]], -1)
     out["robot0_eef_pos"] = obs["robot0_eef_pos"] @ R.T + t
@@ -187,7 +189,7 @@ def test_tiny_training_run_drives_the_loss_down(method):
             return sum(policy(batch)[0].item() for _ in range(4)) / 4
 
     before = held_out_loss()
-    for _ in range(60):
+    for _ in range(100):  # MeanFlow from this seed's weights needs more than 60 (1.90 -> 1.56 at 60, 0.82 at 100)
         loss, info = policy(batch)
         opt.zero_grad()
         loss.backward()

@@ -63,15 +63,19 @@ def test_dataset_windows_padding_split_and_errors(tmp_path):
         DemoDataset(path)
 
 
-def test_augmentation_rotates_everything_about_the_gripper(tmp_path):
+def test_augmentation_turns_the_scene_about_the_robot_base(tmp_path):
     ds = DemoDataset(make_file(tmp_path / "d.hdf5"), augment=True)
-    np.random.seed(3)
     a, plain = ds[5], DemoDataset(tmp_path / "d.hdf5")[5]
-    c = plain["robot0_eef_pos"][-1]
-    torch.testing.assert_close(a["robot0_eef_pos"][-1], c)  # the current gripper stays put
-    d_plain = (plain["action"][:, :3] - c).norm(dim=-1)
-    torch.testing.assert_close((a["action"][:, :3] - c).norm(dim=-1), d_plain, atol=1e-5, rtol=0)
-    assert not torch.allclose(a["action"][:, :3], plain["action"][:, :3])
+    c, c_aug = plain["robot0_eef_pos"][-1], a["robot0_eef_pos"][-1]
+    # about the base (the origin): heights and distances to it stay, the gripper moves with the scene
+    torch.testing.assert_close(a["action"][:, :3].norm(dim=-1), plain["action"][:, :3].norm(dim=-1), atol=1e-5, rtol=0)
+    torch.testing.assert_close(a["point_cloud"][..., 2], plain["point_cloud"][..., 2])
+    assert (c_aug - c).norm() > 1e-3
+    # and rigidly: distances to the gripper stay too (the precomputed point graphs rely on it)
+    torch.testing.assert_close((a["action"][:, :3] - c_aug).norm(dim=-1), (plain["action"][:, :3] - c).norm(dim=-1),
+                               atol=1e-5, rtol=0)
+    torch.testing.assert_close((a["point_cloud"][..., :3] - c_aug).norm(dim=-1),
+                               (plain["point_cloud"][..., :3] - c).norm(dim=-1), atol=1e-5, rtol=0)
 
 
 def test_point_graphs_are_each_frames_graph_seen_from_the_windows_gripper_and_crops_keep_the_pixels(tmp_path):

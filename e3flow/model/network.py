@@ -1,7 +1,7 @@
 """The E3Flow network: observation encoder (points + image + proprioception) and the spherical U-Net.
 
     net = E3FlowNetwork(NetworkConfig.preset("paper"))
-    cond = net.encode(point_cloud, image, eef_pos, eef_rot, gripper, center)   # once per action chunk
+    cond = net.encode(point_cloud, image, eef_pos, eef_rot, gripper, center, base_pos=base)  # once per chunk
     prepared = net.prepare(cond)                                                # once per action chunk
     v = net.denoise(x, t, prepared=prepared)                                    # every flow / diffusion step
     v10 = net.predict(x10, t, prepared)                                         # the same on (B, T, 10) actions
@@ -11,10 +11,10 @@
 ``.image`` (the wrist-image encoder, None where the network does not read the wrist image).
 
 Shapes (To = n_obs_steps, T = horizon, n = (lmax+1)^2): point_cloud (B, To, N, 3|6), image (B, To, 3, H, W) in
-[-1, 1] or None, eef_pos (B, To, 3), eef_rot (B, To, 3, 3), gripper (B, To, 2), center (B, 3); cond
-(B, n, C_cond); x and v (B, T, n, 3) irreps actions (see proprio.action_to_irreps). Rotating every position,
-rotation and x by g (about ``center``) turns cond and v by the Wigner-D of g; translating positions and center
-together changes nothing.
+[-1, 1] or None, eef_pos (B, To, 3), eef_rot (B, To, 3, 3), gripper (B, To, 2), center (B, 3), base_pos (B, 3)
+(the robot base's position); cond (B, n, C_cond); x and v (B, T, n, 3) irreps actions (see
+proprio.action_to_irreps). Rotating every position (base_pos too), rotation and x by g (about ``center``) turns
+cond and v by the Wigner-D of g; translating positions and center together changes nothing.
 """
 
 from __future__ import annotations
@@ -102,6 +102,10 @@ class NetworkConfig(DictConfig):
     """How the eye-in-hand image enters: 'fem' (cross-attention + gate), 'cat' (concatenation), 'none'."""
     unet_down_dims: tuple[int, ...] = (200, 400, 800)
     """Irreps channels of the U-Net levels."""
+    base_position: bool = True
+    """Give the network the robot base's position relative to the gripper (one more l=1 proprio channel). Without
+    it a gripper-centred equivariant network cannot tell where the arm stands, yet where the expert puts things
+    and which wrist poses the joint limits allow are fixed in the base frame."""
     unet_norm: str = "sequence"
     """The U-Net's norms (unet.UNET_NORMS): "sequence" takes statistics over the whole action sequence (time and
     channel groups), so the predicted velocity scales with its input; "step" normalises each time step alone."""
@@ -169,14 +173,16 @@ class E3FlowNetwork(nn.Module):
                                         cfg.knn_k, cfg.attention_heads, cfg.radial_basis, cfg.radial_cutoff)
         self.fusion = Fusion(cfg.fusion, cfg.visual_dim, cfg.image_dim, cfg.attention_heads)
         self.image = ResNet18(cfg.image_dim, cfg.image_width) if self.fusion.uses_image else None
-        self.cond_channels = cfg.n_obs_steps * (cfg.visual_dim + PROPRIO_CHANNELS)
+        self.cond_channels = cfg.n_obs_steps * (cfg.visual_dim + PROPRIO_CHANNELS + cfg.base_position)
         self.unet = SphericalTemporalUNet(cfg.lmax, ACTION_CHANNELS, self.cond_channels, cfg.unet_down_dims,
                                           cfg.unet_kernel, cfg.time_dim, cfg.n_times, norm=cfg.unet_norm)
 
-    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, **extra) -> torch.Tensor:
-        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + 4)). See module docstring.
+    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, base_pos=None,
+               **extra) -> torch.Tensor:
+        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + 4 or 5)). See module docstring.
 
         point_graph (B, To, G) or None: the first encoder level's graph of each cloud (PointCloudEncoder.forward).
+        base_pos (B, 3): the robot base's position, required with ``base_position`` (ignored without).
         ``extra``: inputs other networks read (DP's head_image), ignored here.
         """
         B, To = point_cloud.shape[:2]
@@ -191,8 +197,13 @@ class E3FlowNetwork(nn.Module):
                 raise ValueError(f"fusion {self.cfg.fusion!r} needs the eye-in-hand image")
             tokens, pooled = self.image(image.flatten(0, 1))
         f = self.fusion(f, tokens, pooled).unflatten(0, (B, To))
-        proprio = proprio_to_irreps(eef_pos - center.unsqueeze(1), eef_rot, gripper, self.cfg.lmax)
-        cond = torch.cat([f, proprio], dim=-1)  # (B, To, n, C + 4)
+        base = None
+        if self.cfg.base_position:
+            if base_pos is None:
+                raise ValueError("NetworkConfig.base_position needs base_pos, the robot base's position (B, 3)")
+            base = (base_pos - center).unsqueeze(1).expand(B, To, 3)
+        proprio = proprio_to_irreps(eef_pos - center.unsqueeze(1), eef_rot, gripper, self.cfg.lmax, base)
+        cond = torch.cat([f, proprio], dim=-1)  # (B, To, n, C + 4 or 5)
         return cond.transpose(1, 2).flatten(2)
 
     def prepare(self, cond: torch.Tensor) -> list[torch.Tensor]:
