@@ -5,7 +5,9 @@ A recorded observation (the twin, the real rig, a demonstration file) holds ``po
 ``robot0_eye_in_hand_image`` (84, 84, 3) uint8, ``robot0_eef_pos`` (3,), ``robot0_eef_quat`` (4,) xyzw and
 ``robot0_gripper_qpos`` (2,), and beside them ``head_image`` (84, 84, 3) uint8, the head camera's colour image
 (OPTIONAL_KEYS: recorded by the twin, the rig and collect, read only by a policy that uses it, DP); the policy
-takes the same keys as float tensors, the images (3, 84, 84) in [0, 1].
+takes the same keys as float tensors, the images (3, 84, 84) in [0, 1]. Every position is in the robot base
+frame (the world origin is the base); a policy input may say otherwise with ``robot0_base_pos`` (B, To, 3), the
+base's position (e3flow.policy.base_position), as the equivariance tests do when they move the whole scene.
 """
 
 from __future__ import annotations

@@ -120,9 +120,10 @@ class TrainConfig(DictConfig):
     valid_windows: int = 32
     """Windows of the held-out demos (a fixed, evenly spaced subset; fixed noise) of the open-loop validation."""
     augment: bool = True
-    """Rotation augmentation about the robot base's vertical axis and a random crop of the wrist image (E3Flow). The baselines get
-    their papers' augmentation from the same pipeline: DP the wrist-image random crop alone (a rotated cloud and
-    actions under unrotated images would contradict its labels), DP3 none (it reads no wrist image)."""
+    """Rotation augmentation about the robot base's vertical axis and a random crop of the wrist image (E3Flow).
+    The baselines get their papers' augmentation from the same pipeline: DP the wrist-image random crop alone (a
+    rotated cloud and actions under unrotated images would contradict its labels), DP3 none (it reads no wrist
+    image)."""
     max_steps: int | None = None
     """Stop after this many optimizer steps (tests, smoke runs); None: run all epochs."""
     max_minutes: float | None = None
