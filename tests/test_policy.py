@@ -94,6 +94,19 @@ def test_save_load_round_trip_gives_identical_actions(tmp_path):
     assert loaded.normalizer.pos_scale.item() == pytest.approx(0.4)
 
 
+def test_a_checkpoint_saved_before_the_base_input_loads_without_it(tmp_path):
+    policy = randomise(E3FlowPolicy(E3FlowConfig(network=NetworkConfig(**TINY, base_position=False))))
+    policy.save_pretrained(tmp_path)
+    cfg = json.loads((tmp_path / "config.json").read_text())
+    del cfg["network"]["base_position"]  # as config.json was written before the field existed
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    loaded = E3FlowPolicy.from_pretrained(tmp_path)
+    assert loaded.config.network.base_position is False
+    obs, noise = observation(), torch.randn(2, 16, 10)
+    assert torch.equal(loaded.predict_action(obs, noise=noise)["action"], policy.predict_action(obs, noise=noise)["action"])
+    assert NetworkConfig().base_position and E3FlowConfig.preset("cpu").network.base_position  # new ones see the base
+
+
 def test_bad_checkpoints_name_the_field(tmp_path):
     policy = tiny_policy()
     policy.save_pretrained(tmp_path)

@@ -60,6 +60,8 @@ DP3_PRESETS = {
     "cpu": dict(architecture="dp3", point_mlp=(64, 128, 256), point_dim=64, state_dim=64,
                 unet_down_dims=(80, 160), unet_kernel=5, time_dim=32),
 }
+#: fields added to NetworkConfig after checkpoints were saved, with the value those checkpoints' networks had
+FIELDS_ADDED_SINCE = {"base_position": False}
 #: NetworkConfig.preset(name, architecture): overrides of the defaults (every architecture has the same names)
 ARCHITECTURE_PRESETS = {"e3flow": PRESETS, "dp": DP_PRESETS, "dp3": DP3_PRESETS}
 assert all(sorted(p) == sorted(PRESETS) for p in ARCHITECTURE_PRESETS.values())
@@ -144,6 +146,11 @@ class NetworkConfig(DictConfig):
             raise ValueError("NetworkConfig.encoder_channels and encoder_points need one entry per level")
         if self.lmax < 1:
             raise ValueError("NetworkConfig.lmax must be >= 1: positions and rotations are l=1 features")
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "NetworkConfig":
+        """From a saved config.json; a field added after it was written takes the value of the network it saved."""
+        return super().from_dict({**FIELDS_ADDED_SINCE, **d})
 
     @classmethod
     def preset(cls, name: str, architecture: str = "e3flow", **overrides) -> "NetworkConfig":
