@@ -2,9 +2,9 @@
 
     net = E3FlowNetwork(NetworkConfig.preset("paper"))
     cond = net.encode(point_cloud, image, eef_pos, eef_rot, gripper, center, base_pos=base)  # once per chunk
-    prepared = net.prepare(cond)                                                # once per action chunk
-    v = net.denoise(x, t, prepared=prepared)                                    # every flow / diffusion step
-    v10 = net.predict(x10, t, prepared)                                         # the same on (B, T, 10) actions
+    prepared = net.prepare(cond)                # once per action chunk
+    v = net.denoise(x, t, prepared=prepared)    # every flow / diffusion step
+    v10 = net.predict(x10, t, prepared)         # the same on (B, T, 10) actions
 
 ``make_network(cfg)`` builds the network ``cfg.architecture`` names: this one ("e3flow") or a baseline ("dp",
 "dp3", model/baselines.py). All three offer encode / prepare / predict, the calls E3FlowPolicy makes, and
