@@ -93,10 +93,16 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
                             "steps_held": len(twin.ik_held), "steps_projected": len(twin.ik_projected),
                             "steps_at_joint_limit": len(twin.ik_at_limit),
                             "joints_at_limit": joint_counts(twin.ik_at_limit),
-                            "stage": stages[stage] if stages else None})
+                            "stage": stages[stage] if stages else None, "final": final_state(twin)})
     finally:
         env.close()
     return results, latencies
+
+
+def final_state(twin) -> dict[str, float]:
+    """The task's success check at the episode's end, every entry but ``success`` (StackBlocks: whether the red
+    block is on the table, the green one's offset from it): which part of a failed episode missed."""
+    return {k: round(float(v.reshape(-1)[0]), 1) for k, v in twin.evaluate().items() if k != "success"}
 
 
 def joint_counts(at_limit: list[tuple[int, tuple[int, ...]]]) -> dict[str, int]:

@@ -86,6 +86,14 @@ def test_stage_from_privileged_state():
         red.set_pose(Pose.create_from_pq(torch.tensor([table]), torch.tensor([[1.0, 0, 0, 0]])))
         green.set_pose(Pose.create_from_pq(torch.tensor([[0.3, 0.0, 1.5 * twin.BLOCK]]), torch.tensor([[1.0, 0, 0, 0]])))
         assert twin.STAGES[twin.stage(start)] == "placed"
+        info = twin.evaluate()  # the measurements behind the check, recorded at each episode's end
+        assert bool(info["red_on_table"][0]) and float(info["green_offset_mm"][0]) == pytest.approx(0.0, abs=0.5)
+        assert float(info["green_above_mm"][0]) == pytest.approx(0.0, abs=0.5)
+        green.set_pose(Pose.create_from_pq(torch.tensor([[0.3, 0.03, 1.5 * twin.BLOCK]]), torch.tensor([[1.0, 0, 0, 0]])))
+        info = twin.evaluate()  # 30 mm beside the red block: more than 0.6 edges (21 mm) off, not stacked
+        assert not bool(info["stacked"][0]) and float(info["green_offset_mm"][0]) == pytest.approx(30.0, abs=0.5)
+        red.set_pose(Pose.create_from_pq(torch.tensor([[0.3, 0.0, twin.BLOCK]]), torch.tensor([[1.0, 0, 0, 0]])))
+        assert not bool(twin.evaluate()["red_on_table"][0])  # 17.5 mm above its resting height
     finally:
         env.close()
     for env_id, extra in (("StoringToys-v1", "in_bowl"), ("BottlePlace-v1", "upright"), ("Assembly-v1", "inserted_one")):
@@ -115,6 +123,9 @@ def test_evaluate_records_ik_failures_held_steps_and_stages(tmp_path):
     still = evaluate(policy, "StackBlocks-v1", 1, None, record=0, max_steps=steps)
     (r,) = still["episodes_detail"]
     assert r["ik_failures"] == r["steps_held"] == 0 and r["stage"] == "none" and policy.resets == 1
+    # the task's check at the end: the red block still on the slope, the green one beside it, not held
+    assert r["final"]["red_on_table"] == 0.0 and r["final"]["released"] == 1.0
+    assert 80 < r["final"]["green_offset_mm"] < 100  # the blocks rest 9 cm apart against the slope's stop
     for key in ("success_rate", "mean_episode_length", "latency_ms_per_chunk", "episodes_detail"):
         assert key in still
     assert still["mean_episode_length"] == steps and still["latency_ms_per_chunk"] == 0.0

@@ -79,7 +79,11 @@ class StackBlocksEnv(PiperTwinEnv):
         released = not bool(self.agent.is_grasping(self.blocks[1])[0])
         still = float(self.blocks[1].linear_velocity[0].norm()) < 0.05
         success = bool(on_table and stacked and released and still)
-        return {"success": torch.tensor([success]), "stacked": torch.tensor([bool(stacked)])}
+        # the measurements behind the check, so that a failed episode's end says which part missed and by how much
+        return {"success": torch.tensor([success]), "stacked": torch.tensor([bool(stacked)]),
+                "red_on_table": torch.tensor([bool(on_table)]), "released": torch.tensor([released]),
+                "green_offset_mm": torch.tensor([1000 * float(np.linalg.norm(green[:2, 3] - red[:2, 3]))]),
+                "green_above_mm": torch.tensor([1000 * float(green[2, 3] - red[2, 3] - edge)])}
 
     def stage_start(self) -> list[float]:
         """What :meth:`stage` compares with, taken right after reset: the green block's height."""
