@@ -50,8 +50,8 @@ def test_paper_presets_have_the_papers_sizes():
     assert (dp.image_width, dp.image_dim, dp.spatial_keypoints, dp.unet_down_dims) == (64, 64, 32, (256, 512, 1024))
     dp3 = NetworkConfig.preset("paper", architecture="dp3")
     assert (dp3.point_mlp, dp3.point_dim, dp3.state_dim, dp3.unet_down_dims) == ((64, 128, 256), 64, 64, (512, 1024, 2048))
-    # DP's condition: two cameras x 64 + 11 proprioception, per observation step
-    assert make_network(NetworkConfig.preset("cpu", architecture="dp")).cond_channels == 2 * (2 * 64 + 11)
+    # DP's condition: two cameras x 64 + 11 proprioception + the base's position, per observation step
+    assert make_network(NetworkConfig.preset("cpu", architecture="dp")).cond_channels == 2 * (2 * 64 + 11 + 3)
 
 
 def test_dp3_reads_the_cloud_and_not_the_image_dp_reads_both_cameras():
@@ -66,6 +66,20 @@ def test_dp3_reads_the_cloud_and_not_the_image_dp_reads_both_cameras():
             other = {**obs, key: obs[key].flip(0)}  # the batch's two samples swapped in this key only
             moved = policy.predict_action(other, noise=x)["action_pred"]
             assert torch.equal(moved, base) == expect_equal, (arch, key)
+
+
+@pytest.mark.parametrize("arch", ["dp", "dp3"])
+def test_baselines_see_where_the_robot_base_is_when_configured(arch):
+    """Centred on the gripper like E3Flow, the baselines know where the arm stands only from the base's position
+    (their papers read world-frame state): moving the base alone changes the prediction, unless switched off."""
+    torch.manual_seed(0)
+    obs, x = baseline_obs(), torch.randn(2, 16, 10)
+    moved = {**obs, "robot0_base_pos": torch.tensor([0.1, -0.2, 0.05]).expand(2, 2, 3)}
+    for base_position in (True, False):
+        policy = randomise(small_policy(arch, base_position=base_position), seed=1)
+        same = torch.equal(policy.predict_action(obs, noise=x)["action_pred"],
+                           policy.predict_action(moved, noise=x)["action_pred"])
+        assert same != base_position
 
 
 @pytest.mark.parametrize("arch, method", [("dp", "ddpm"), ("dp3", "ddim"), ("dp3", "rectified_flow")])

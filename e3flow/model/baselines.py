@@ -7,8 +7,10 @@
 
 Inputs are the policy's normalised, gripper-centred ones (Normalizer.observation): point_cloud (B, To, N, 3|6),
 image (B, To, 3, H, W) in [-1, 1] (the wrist camera), eef_pos (B, To, 3), eef_rot (B, To, 3, 3), gripper (B, To, 2),
-center (B, 3) (zeros: the cloud is already centred on the latest eef), head_image (B, To, 3, H', W') in [-1, 1]
-(DP only). cond (B, C_cond); x and y (B, T, 10) normalised actions (y: the method's velocity or noise).
+center (B, 3) (zeros: the cloud is already centred on the latest eef), base_pos (B, 3) the robot base relative to
+it (read when NetworkConfig.base_position: with it the state says where the gripper is in the base frame, as the
+world-frame state of DP's and DP3's papers does), head_image (B, To, 3, H', W') in [-1, 1] (DP only). cond
+(B, C_cond); x and y (B, T, 10) normalised actions (y: the method's velocity or noise).
 
 Both feed the same :class:`~e3flow.model.cnn_unet.ConditionalUnet1D` with the observation features of every
 step concatenated (DP's ``obs_as_global_cond``). Neither is equivariant: a rotated scene is a new input.
@@ -28,13 +30,24 @@ from e3flow.model.image_encoder import ResNet18
 if TYPE_CHECKING:  # network.py imports this module
     from e3flow.model.network import NetworkConfig
 
-#: proprioception per step: eef position (3), rotation columns 1 and 2 (6, the actions' own rotation form), gripper (2)
+#: proprioception per step: eef position (3), rotation columns 1 and 2 (6, the actions' own rotation form), gripper
+#: (2), and with NetworkConfig.base_position the robot base's position relative to the latest eef (3)
 PROPRIO_DIM = 11
 
 
-def proprio_vector(eef_pos: torch.Tensor, eef_rot: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
-    """eef_pos (..., 3), eef_rot (..., 3, 3), gripper (..., 2) -> (..., 11)."""
-    return torch.cat([eef_pos, eef_rot[..., :, 0], eef_rot[..., :, 1], gripper], dim=-1)
+def proprio_dim(cfg: "NetworkConfig") -> int:
+    return PROPRIO_DIM + 3 * cfg.base_position
+
+
+def proprio_vector(cfg: "NetworkConfig", eef_pos: torch.Tensor, eef_rot: torch.Tensor, gripper: torch.Tensor,
+                   base_pos: torch.Tensor | None) -> torch.Tensor:
+    """eef_pos (B, To, 3), eef_rot (B, To, 3, 3), gripper (B, To, 2), base_pos (B, 3) -> (B, To, proprio_dim)."""
+    parts = [eef_pos, eef_rot[..., :, 0], eef_rot[..., :, 1], gripper]
+    if cfg.base_position:
+        if base_pos is None:
+            raise ValueError("NetworkConfig.base_position needs base_pos, the robot base's position (B, 3)")
+        parts.append(base_pos[:, None].expand_as(eef_pos))
+    return torch.cat(parts, dim=-1)
 
 
 class SpatialSoftmax(nn.Module):
@@ -95,7 +108,7 @@ class _Baseline(nn.Module):
 
 class DPNetwork(_Baseline):
     """Diffusion Policy's image network: a ResNet-18 encoder per camera (wrist, and head when cfg.head_image),
-    proprioception, all To steps concatenated -> cond (B, To * (cameras * image_dim + 11)) -> CNN U-Net."""
+    proprioception, all To steps concatenated -> cond (B, To * (cameras * image_dim + proprio_dim)) -> CNN U-Net."""
 
     def __init__(self, cfg: "NetworkConfig"):
         super().__init__()
@@ -103,11 +116,11 @@ class DPNetwork(_Baseline):
         self.image = ImageEncoder(cfg.image_width, cfg.spatial_keypoints, cfg.image_dim)
         # DP gives every camera its own encoder (share_rgb_model = False)
         self.head = ImageEncoder(cfg.image_width, cfg.spatial_keypoints, cfg.image_dim) if cfg.head_image else None
-        self._unet(cfg, (2 if cfg.head_image else 1) * cfg.image_dim + PROPRIO_DIM)
+        self._unet(cfg, (2 if cfg.head_image else 1) * cfg.image_dim + proprio_dim(cfg))
 
     def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, head_image=None,
-               **extra) -> torch.Tensor:
-        """-> (B, To * (cameras * image_dim + 11)); the point cloud is not used (see the module docstring)."""
+               base_pos=None, **extra) -> torch.Tensor:
+        """-> (B, To * (cameras * image_dim + proprio_dim)); the point cloud is not used (the module docstring)."""
         self._check_steps(eef_pos)
         if image is None:
             raise ValueError("the DP network needs the eye-in-hand image 'robot0_eye_in_hand_image'")
@@ -117,7 +130,7 @@ class DPNetwork(_Baseline):
             if head_image is None:
                 raise ValueError("the DP network with NetworkConfig.head_image = True needs the observation 'head_image'")
             parts.append(self.head(head_image.flatten(0, 1)).unflatten(0, (B, To)))
-        parts.append(proprio_vector(eef_pos, eef_rot, gripper))
+        parts.append(proprio_vector(self.cfg, eef_pos, eef_rot, gripper, base_pos))
         return torch.cat(parts, -1).flatten(1)
 
 
@@ -140,7 +153,7 @@ class PointNetEncoder(nn.Module):
 
 class DP3Network(_Baseline):
     """3D Diffusion Policy: PointNetEncoder of the centred cloud (xyz, or xyz + colour when cfg.point_colour) and a
-    state MLP 11 -> state_dim -> state_dim per step, concatenated over To -> cond (B, To * (point_dim + state_dim))
+    state MLP proprio_dim -> state_dim -> state_dim per step, concatenated over To -> cond (B, To * (point_dim + state_dim))
     -> CNN U-Net. The wrist image is not read (``image`` is None)."""
 
     def __init__(self, cfg: "NetworkConfig"):
@@ -148,10 +161,11 @@ class DP3Network(_Baseline):
         self.cfg = cfg
         self.image = None
         self.points = PointNetEncoder(6 if cfg.point_colour else 3, cfg.point_mlp, cfg.point_dim)
-        self.state = nn.Sequential(nn.Linear(PROPRIO_DIM, cfg.state_dim), nn.ReLU(), nn.Linear(cfg.state_dim, cfg.state_dim))
+        self.state = nn.Sequential(nn.Linear(proprio_dim(cfg), cfg.state_dim), nn.ReLU(), nn.Linear(cfg.state_dim, cfg.state_dim))
         self._unet(cfg, cfg.point_dim + cfg.state_dim)
 
-    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, **extra) -> torch.Tensor:
+    def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, base_pos=None,
+               **extra) -> torch.Tensor:
         """-> (B, To * (point_dim + state_dim)); positions relative to ``center`` (zeros from the policy)."""
         self._check_steps(point_cloud)
         if self.cfg.point_colour and point_cloud.shape[-1] != 6:
@@ -160,4 +174,5 @@ class DP3Network(_Baseline):
         xyz = point_cloud[..., :3] - center[:, None, None]
         cloud = torch.cat([xyz, point_cloud[..., 3:6]], -1) if self.cfg.point_colour else xyz
         f = self.points(cloud.flatten(0, 1)).unflatten(0, (B, To))
-        return torch.cat([f, self.state(proprio_vector(eef_pos, eef_rot, gripper))], -1).flatten(1)
+        state = self.state(proprio_vector(self.cfg, eef_pos, eef_rot, gripper, base_pos))
+        return torch.cat([f, state], -1).flatten(1)
