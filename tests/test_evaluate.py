@@ -92,6 +92,8 @@ def test_stage_from_privileged_state():
         green.set_pose(Pose.create_from_pq(torch.tensor([[0.3, 0.03, 1.5 * twin.BLOCK]]), torch.tensor([[1.0, 0, 0, 0]])))
         info = twin.evaluate()  # 30 mm beside the red block: more than 0.6 edges (21 mm) off, not stacked
         assert not bool(info["stacked"][0]) and float(info["green_offset_mm"][0]) == pytest.approx(30.0, abs=0.5)
+        assert float(info["green_dy_mm"][0]) == pytest.approx(30.0, abs=0.5)  # to the robot's left
+        assert float(info["green_dx_mm"][0]) == pytest.approx(0.0, abs=0.5)
         red.set_pose(Pose.create_from_pq(torch.tensor([[0.3, 0.0, twin.BLOCK]]), torch.tensor([[1.0, 0, 0, 0]])))
         assert not bool(twin.evaluate()["red_on_table"][0])  # 17.5 mm above its resting height
     finally:

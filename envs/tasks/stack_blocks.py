@@ -83,6 +83,9 @@ class StackBlocksEnv(PiperTwinEnv):
         return {"success": torch.tensor([success]), "stacked": torch.tensor([bool(stacked)]),
                 "red_on_table": torch.tensor([bool(on_table)]), "released": torch.tensor([released]),
                 "green_offset_mm": torch.tensor([1000 * float(np.linalg.norm(green[:2, 3] - red[:2, 3]))]),
+                # its direction: x away from the robot, y to its left (the table frame)
+                "green_dx_mm": torch.tensor([1000 * float(green[0, 3] - red[0, 3])]),
+                "green_dy_mm": torch.tensor([1000 * float(green[1, 3] - red[1, 3])]),
                 "green_above_mm": torch.tensor([1000 * float(green[2, 3] - red[2, 3] - edge)])}
 
     def stage_start(self) -> list[float]:
