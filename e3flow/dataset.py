@@ -34,6 +34,7 @@ import h5py
 import numpy as np
 import torch
 
+from contract.actions import ACTION_PARTS
 from contract.observation import OBS_KEYS
 
 
@@ -232,6 +233,21 @@ class DemoDataset(torch.utils.data.Dataset):
         H, W = image.shape[1:3]
         y0, x0 = rng.integers(0, H - self.crop + 1), rng.integers(0, W - self.crop + 1)
         return s, image[:, y0: y0 + self.crop, x0: x0 + self.crop]
+
+    def event_windows(self, lead: int, min_change: float = 0.01) -> list[tuple[int, int]]:
+        """(window index, executed step) per change of a demo's gripper command by more than ``min_change`` (m): a
+        grasp or a release, where a pick or a place is decided. The window's last observation is ``lead`` steps
+        before the change; its executed step lead - 1 commands the last pose before it. Changes fewer than
+        ``lead`` steps into a demo are left out."""
+        where = {key: i for i, key in enumerate(self.index)}
+        out = []
+        for d, T in enumerate(self.lengths):
+            grip = self._window(d, "action", 0, T)[:, ACTION_PARTS["gripper"].start]
+            for change in np.flatnonzero(np.abs(np.diff(grip)) > min_change) + 1:
+                last_obs = int(change) - lead
+                if last_obs >= 0:
+                    out.append((where[(d, last_obs - (self.n_obs_steps - 1))], lead - 1))
+        return out
 
     def normalizer_stats(self) -> dict:
         """Everything Normalizer.fit needs, from this split's samples (cloud subsampled to keep it light)."""

@@ -227,11 +227,14 @@ def lr_factor(step: int, warmup: int, total_steps: int | None = None, time_fract
 
 
 @torch.no_grad()
-def validation_errors(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor) -> dict:
+def validation_errors(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor, at: torch.Tensor | None = None,
+                      prefix: str = "valid_") -> dict:
     """Open-loop errors of the policy's sampled chunks on a fixed batch of windows (obs + "action"), with fixed
-    initial noise (B, horizon, 10): over the executed n_action_steps, the mean position error (mm), rotation error
-    (deg, the geodesic angle between the Gram-Schmidt frames of contract.actions.action_to_matrix) and gripper
-    error (finger opening, mm). The caller's random stream is left as it was (DDPM's step noise is seeded)."""
+    initial noise (B, horizon, 10): over the executed n_action_steps (or only at executed step ``at[b]`` of window
+    b, (B,) integers), the mean position error (mm), rotation error (deg, the geodesic angle between the
+    Gram-Schmidt frames of contract.actions.action_to_matrix) and gripper error (finger opening, mm), named
+    ``prefix`` + pos_mm, rot_deg, gripper_mm. The caller's random stream is left as it was (DDPM's step noise is
+    seeded)."""
     device = next(policy.parameters()).device
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(0)
@@ -241,11 +244,14 @@ def validation_errors(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor) ->
         policy.train(was_training)
     start = policy.config.n_obs_steps - 1
     target = batch["action"][:, start: start + pred.shape[1]].to(pred)
+    if at is not None:
+        rows = torch.arange(len(at))
+        pred, target = pred[rows, at.to(pred.device)], target[rows, at.to(pred.device)]
     R_pred, R_true = action_to_matrix(pred.cpu())[..., :3, :3], action_to_matrix(target.cpu())[..., :3, :3]
     cos = ((R_pred.transpose(-1, -2) @ R_true).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return {"valid_pos_mm": 1e3 * float((pred[..., :3] - target[..., :3]).norm(dim=-1).mean()),
-            "valid_rot_deg": float(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).mean()),
-            "valid_gripper_mm": 1e3 * float((pred[..., 9] - target[..., 9]).abs().mean())}
+    return {f"{prefix}pos_mm": 1e3 * float((pred[..., :3] - target[..., :3]).norm(dim=-1).mean()),
+            f"{prefix}rot_deg": float(torch.rad2deg(torch.arccos(cos.clamp(-1, 1))).mean()),
+            f"{prefix}gripper_mm": 1e3 * float((pred[..., 9] - target[..., 9]).abs().mean())}
 
 
 def _rng_state() -> dict:
@@ -283,8 +289,9 @@ class Trainer:
     seeds); the checkpoint with the best success rate so far is kept in checkpoints/best (a tie: the later one).
 
     The open-loop validation errors (:func:`validation_errors`) of the EMA policy on the held-out demos (the file's
-    ``mask/valid``) are logged every ``cfg.valid_every`` epochs and at the end; a file without held-out demos logs
-    none. ``clock`` (seconds, monotonic) times the max_minutes budget and its schedule (tests pass a fake one)."""
+    ``mask/valid``) are logged every ``cfg.valid_every`` epochs and at the end, and the same errors at the demos'
+    grasps and releases (valid_event_*, train_event_*: :meth:`_event_batches`); a file without held-out demos logs
+    none of the valid_ ones. ``clock`` (seconds, monotonic) times the max_minutes budget and its schedule (tests pass a fake one)."""
 
     def __init__(self, cfg: TrainConfig, new_run: bool = False, evaluate: Callable[[E3FlowPolicy], dict] | None = None,
                  clock: Callable[[], float] = time.monotonic):
@@ -338,6 +345,8 @@ class Trainer:
                                            weight_decay=cfg.weight_decay)
         self.ema = EMA(self.policy) if self.ranks.is_main else None
         self.valid_batch = self._valid_batch() if self.ranks.is_main and cfg.valid_every else None
+        validates = self.ranks.is_main and cfg.valid_every
+        self.event_batches = self._event_batches(policy_cfg.n_action_steps) if validates else {}
         self.step, self.epoch, self.best = 0, 0, -1.0
         self.epoch_step = 0  # batches done in the current epoch: a run stopped inside an epoch resumes there
         self.train_seconds = 0.0  # wall time spent training, over every call (the max_minutes budget)
@@ -425,6 +434,24 @@ class Trainer:
         batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
         noise = torch.randn(len(pick), *batch["action"].shape[1:], generator=torch.Generator().manual_seed(cfg.seed))
         return batch, noise
+
+    def _event_batches(self, n_action_steps: int) -> dict[str, tuple[dict, torch.Tensor, torch.Tensor]]:
+        """The windows at the demos' gripper changes (DemoDataset.event_windows, ``n_action_steps // 2`` steps
+        ahead): "valid_event_" all of the held-out demos', "train_event_" up to valid_windows of the training demos'
+        (unaugmented: how closely the policy fits its own demos where a pick or a place is decided). Each is one
+        batch with its fixed initial noise and the executed step to measure; a split without changes is left out."""
+        cfg, out = self.cfg, {}
+        for prefix, split, n_demos in (("valid_event_", "valid", None), ("train_event_", "train", cfg.n_demos)):
+            demos = DemoDataset(cfg.data, **self.windows, split=split, n_demos=n_demos, seed=cfg.seed, in_memory=False,
+                                head_image=self.reads_head_image)
+            events = demos.event_windows(lead=max(1, n_action_steps // 2))[: cfg.valid_windows] if len(demos) else []
+            if events:
+                samples = [demos[i] for i, _ in events]
+                batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+                noise = torch.randn(len(events), *batch["action"].shape[1:],
+                                    generator=torch.Generator().manual_seed(cfg.seed))
+                out[prefix] = batch, noise, torch.tensor([step for _, step in events])
+        return out
 
     def lr_at(self, step: int, train_seconds: float) -> float:
         """The learning rate of optimizer step ``step`` taken after ``train_seconds`` of training (lr_factor): over
@@ -543,6 +570,9 @@ class Trainer:
         cfg = self.cfg
         if self.valid_batch is not None and (done or (finished and self.epoch % cfg.valid_every == 0)):
             record.update(validation_errors(self.ema.model, *self.valid_batch))
+        if self.event_batches and (done or (finished and self.epoch % cfg.valid_every == 0)):
+            for prefix, (batch, noise, at) in self.event_batches.items():
+                record.update(validation_errors(self.ema.model, batch, noise, at, prefix))
         if cfg.eval_every and (done or (finished and self.epoch % cfg.eval_every == 0)):
             summary = self.evaluate(self.ema.model)
             record["eval_success"] = summary["success_rate"]

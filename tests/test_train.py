@@ -148,6 +148,8 @@ def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     assert {"train/grad_norm", "train/lr", "epoch/loss", "epoch/valid_pos_mm"} <= set(events.Tags()["scalars"])
     assert {"valid_pos_mm", "valid_rot_deg", "valid_gripper_mm"} <= set(lines[-1])  # the held-out demo's errors
     assert all(math.isfinite(lines[-1][k]) and lines[-1][k] >= 0 for k in ("valid_pos_mm", "valid_rot_deg"))
+    # and at the demos' gripper changes (each demo of make_file closes once), held out and on the training demos
+    assert all(math.isfinite(lines[-1][f"{split}_event_pos_mm"]) for split in ("valid", "train"))
 
     res = subprocess.run([sys.executable, "-m", "apps", "eval", "--checkpoint", str(tmp_path / "run"),
                           "--episodes", "1", "--max-steps", "9", "--record", "1"],
@@ -284,6 +286,18 @@ def test_ema_decay_follows_the_power_law_warmup(tmp_path):
     assert decays == pytest.approx([ema_decay_at(k) for k in (1, 2, 3)], rel=1e-6)
 
 
+def test_event_windows_end_at_the_last_pose_before_each_gripper_change(tmp_path):
+    path = make_file(tmp_path / "d.hdf5")  # every demo closes the gripper at step 10 of 20
+    for To in (1, 2):
+        ds = DemoDataset(path, horizon=16, n_obs_steps=To, split="train")
+        events = ds.event_windows(lead=4)
+        assert len(events) == 2  # one change in each of the 2 training demos
+        for i, step in events:
+            grip = ds[i]["action"][To - 1:, 9]  # the executed actions, from the last observation's step on
+            assert step == 3 and grip[step] == pytest.approx(0.035) and grip[step + 1] == 0.0
+        assert ds.event_windows(lead=11) == []  # the change comes 10 steps in: no window sees it 11 steps ahead
+
+
 def test_validation_errors_measure_position_rotation_and_gripper(tmp_path):
     ds = DemoDataset(make_file(tmp_path / "d.hdf5"), split="valid")
     batch = {k: torch.stack([ds[i][k] for i in (0, 7)]) for k in ds[0]}
@@ -299,6 +313,10 @@ def test_validation_errors_measure_position_rotation_and_gripper(tmp_path):
     policy.predict_action = lambda obs, noise: {"action": moved}
     errors = validation_errors(policy, batch, torch.zeros(2, 16, 10))
     assert errors == pytest.approx({"valid_pos_mm": 5.0, "valid_rot_deg": 10.0, "valid_gripper_mm": 2.0}, rel=1e-4)
+    moved[1, 2, :3] += torch.tensor([0.0, 0.012, 0.0])  # window 1's step 2 another 12 mm off: 13 mm there
+    at = validation_errors(policy, batch, torch.zeros(2, 16, 10), at=torch.tensor([0, 2]), prefix="valid_event_")
+    assert at["valid_event_pos_mm"] == pytest.approx((5.0 + 13.0) / 2, rel=1e-4)  # steps 0 and 2 alone
+    assert at["valid_event_rot_deg"] == pytest.approx(10.0, rel=1e-4)
 
 
 def E3FlowConfig_small():
