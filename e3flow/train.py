@@ -291,7 +291,8 @@ class Trainer:
     The open-loop validation errors (:func:`validation_errors`) of the EMA policy on the held-out demos (the file's
     ``mask/valid``) are logged every ``cfg.valid_every`` epochs and at the end, and the same errors at the demos'
     grasps and releases (valid_event_*, train_event_*: :meth:`_event_batches`); a file without held-out demos logs
-    none of the valid_ ones. ``clock`` (seconds, monotonic) times the max_minutes budget and its schedule (tests pass a fake one)."""
+    none of the valid_ ones. ``clock`` (seconds, monotonic) times the max_minutes budget and its schedule (tests
+    pass a fake one)."""
 
     def __init__(self, cfg: TrainConfig, new_run: bool = False, evaluate: Callable[[E3FlowPolicy], dict] | None = None,
                  clock: Callable[[], float] = time.monotonic):
@@ -344,8 +345,8 @@ class Trainer:
         self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, betas=cfg.betas,
                                            weight_decay=cfg.weight_decay)
         self.ema = EMA(self.policy) if self.ranks.is_main else None
-        self.valid_batch = self._valid_batch() if self.ranks.is_main and cfg.valid_every else None
         validates = self.ranks.is_main and cfg.valid_every
+        self.valid_batch = self._valid_batch() if validates else None
         self.event_batches = self._event_batches(policy_cfg.n_action_steps) if validates else {}
         self.step, self.epoch, self.best = 0, 0, -1.0
         self.epoch_step = 0  # batches done in the current epoch: a run stopped inside an epoch resumes there
@@ -430,9 +431,13 @@ class Trainer:
             print(f"{cfg.data}: no held-out demos (mask/valid): no open-loop validation errors")
             return None
         pick = np.unique(np.linspace(0, len(held_out) - 1, min(cfg.valid_windows, len(held_out))).round().astype(int))
-        samples = [held_out[int(i)] for i in pick]
+        return self._fixed_batch([held_out[int(i)] for i in pick])
+
+    def _fixed_batch(self, samples: list[dict]) -> tuple[dict, torch.Tensor]:
+        """Dataset samples -> one batch and its initial noise (B, horizon, 10), fixed by the run's seed."""
         batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
-        noise = torch.randn(len(pick), *batch["action"].shape[1:], generator=torch.Generator().manual_seed(cfg.seed))
+        seeded = torch.Generator().manual_seed(self.cfg.seed)
+        noise = torch.randn(len(samples), *batch["action"].shape[1:], generator=seeded)
         return batch, noise
 
     def _event_batches(self, n_action_steps: int) -> dict[str, tuple[dict, torch.Tensor, torch.Tensor]]:
@@ -446,11 +451,7 @@ class Trainer:
                                 head_image=self.reads_head_image)
             events = demos.event_windows(lead=max(1, n_action_steps // 2))[: cfg.valid_windows] if len(demos) else []
             if events:
-                samples = [demos[i] for i, _ in events]
-                batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
-                noise = torch.randn(len(events), *batch["action"].shape[1:],
-                                    generator=torch.Generator().manual_seed(cfg.seed))
-                out[prefix] = batch, noise, torch.tensor([step for _, step in events])
+                out[prefix] = *self._fixed_batch([demos[i] for i, _ in events]), torch.tensor([s for _, s in events])
         return out
 
     def lr_at(self, step: int, train_seconds: float) -> float:
@@ -568,9 +569,9 @@ class Trainer:
         at the end; checkpoints/best by its success, a tie to the later), log, checkpoint (every checkpoint_every and
         at the end)."""
         cfg = self.cfg
-        if self.valid_batch is not None and (done or (finished and self.epoch % cfg.valid_every == 0)):
-            record.update(validation_errors(self.ema.model, *self.valid_batch))
-        if self.event_batches and (done or (finished and self.epoch % cfg.valid_every == 0)):
+        if cfg.valid_every and (done or (finished and self.epoch % cfg.valid_every == 0)):
+            if self.valid_batch is not None:
+                record.update(validation_errors(self.ema.model, *self.valid_batch))
             for prefix, (batch, noise, at) in self.event_batches.items():
                 record.update(validation_errors(self.ema.model, batch, noise, at, prefix))
         if cfg.eval_every and (done or (finished and self.epoch % cfg.eval_every == 0)):

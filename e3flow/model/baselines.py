@@ -36,6 +36,7 @@ PROPRIO_DIM = 11
 
 
 def proprio_dim(cfg: "NetworkConfig") -> int:
+    """Width of proprio_vector for this config."""
     return PROPRIO_DIM + 3 * cfg.base_position
 
 
@@ -153,15 +154,16 @@ class PointNetEncoder(nn.Module):
 
 class DP3Network(_Baseline):
     """3D Diffusion Policy: PointNetEncoder of the centred cloud (xyz, or xyz + colour when cfg.point_colour) and a
-    state MLP proprio_dim -> state_dim -> state_dim per step, concatenated over To -> cond (B, To * (point_dim + state_dim))
-    -> CNN U-Net. The wrist image is not read (``image`` is None)."""
+    state MLP proprio_dim -> state_dim -> state_dim per step, concatenated over To -> cond (B, To * (point_dim +
+    state_dim)) -> CNN U-Net. The wrist image is not read (``image`` is None)."""
 
     def __init__(self, cfg: "NetworkConfig"):
         super().__init__()
         self.cfg = cfg
         self.image = None
         self.points = PointNetEncoder(6 if cfg.point_colour else 3, cfg.point_mlp, cfg.point_dim)
-        self.state = nn.Sequential(nn.Linear(proprio_dim(cfg), cfg.state_dim), nn.ReLU(), nn.Linear(cfg.state_dim, cfg.state_dim))
+        self.state = nn.Sequential(nn.Linear(proprio_dim(cfg), cfg.state_dim), nn.ReLU(),
+                                   nn.Linear(cfg.state_dim, cfg.state_dim))
         self._unet(cfg, cfg.point_dim + cfg.state_dim)
 
     def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, base_pos=None,
