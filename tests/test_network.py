@@ -165,12 +165,12 @@ def rotate_cloud(cloud, center, R):
     return out
 
 
-@pytest.mark.parametrize("columns", [6, 3], ids=["colour", "no-colour"])
-def test_point_encoder_equivariant_and_translation_invariant(columns):
-    enc = small_encoder()
+@pytest.mark.parametrize("columns,landmarks", [(6, 0), (3, 0), (6, 3)], ids=["colour", "no-colour", "landmarks"])
+def test_point_encoder_equivariant_and_translation_invariant(columns, landmarks):
+    enc = small_encoder(landmarks=landmarks)
     cloud, center = torch.randn(2, 90, columns), torch.randn(2, 3) * 0.2  # 90 points: not the sampler's 64
     y = enc(cloud, center)
-    assert y.shape == (2, 9, 8) and y[:, 1:].abs().max() > 1e-6
+    assert y.shape == (2, 9, 8 + landmarks) and y[:, 1:].abs().max() > 1e-6
     for _ in range(3):
         R = o3.rand_matrix()
         assert rel_err(enc(rotate_cloud(cloud, center, R), center), D(R) @ y) < TOL
@@ -179,6 +179,21 @@ def test_point_encoder_equivariant_and_translation_invariant(columns):
     shifted[..., :3] += t
     assert rel_err(enc(shifted, center + t), y) < TOL
     assert torch.equal(enc(cloud, center), y)  # deterministic in eval mode
+
+
+def test_landmarks_are_weighted_centroids_of_the_first_level_nodes():
+    enc = small_encoder(landmarks=2)
+    cloud, center = torch.randn(2, 90, 6), torch.randn(2, 3) * 0.2
+    marks = enc(cloud, center)[..., 8:]
+    assert torch.equal(marks[:, 0], torch.zeros(2, 2)) and torch.equal(marks[:, 4:], torch.zeros(2, 5, 2))
+    with torch.no_grad():  # uniform weights: each landmark is the mean of the 64 first-level node positions
+        enc.landmarks.mlp[-1].weight.zero_()
+        enc.landmarks.mlp[-1].bias.zero_()
+    pos = cloud[..., :3] - center[:, None]
+    nodes = pos.gather(1, farthest_point_sampling(pos, 64).unsqueeze(-1).expand(-1, -1, 3))
+    uniform = enc(cloud, center)[..., 8:]
+    assert rel_err(uniform[:, 1:4], nodes.mean(1).unsqueeze(-1).expand(-1, -1, 2)) < TOL
+    assert (uniform - marks).abs().max() > 1e-3  # the learnt weights do move them
 
 
 def test_image_encoder_shapes():
@@ -268,9 +283,9 @@ def random_observation(B=2, To=2, N=80):
                 base_pos=torch.randn(B, 3))
 
 
-@pytest.mark.parametrize("fusion", ["fem", "cat", "none"])
-def test_whole_network_equivariant(fusion):
-    net = randomise(E3FlowNetwork(tiny_config(fusion=fusion)))
+@pytest.mark.parametrize("fusion,landmarks", [("fem", 0), ("cat", 0), ("none", 0), ("fem", 2)])
+def test_whole_network_equivariant(fusion, landmarks):
+    net = randomise(E3FlowNetwork(tiny_config(fusion=fusion, landmarks=landmarks)))
     obs = random_observation()
     x, t = torch.randn(2, 16, 9, 3), torch.rand(2, 1)
     v = net.denoise(x, t, net.encode(**obs))

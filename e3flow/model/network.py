@@ -61,7 +61,7 @@ DP3_PRESETS = {
                 unet_down_dims=(80, 160), unet_kernel=5, time_dim=32),
 }
 #: fields added to NetworkConfig after checkpoints were saved, with the value those checkpoints' networks had
-FIELDS_ADDED_SINCE = {"base_position": False}
+FIELDS_ADDED_SINCE = {"base_position": False, "landmarks": 0}
 #: NetworkConfig.preset(name, architecture): overrides of the defaults (every architecture has the same names)
 ARCHITECTURE_PRESETS = {"e3flow": PRESETS, "dp": DP_PRESETS, "dp3": DP3_PRESETS}
 assert all(sorted(p) == sorted(PRESETS) for p in ARCHITECTURE_PRESETS.values())
@@ -89,6 +89,9 @@ class NetworkConfig(DictConfig):
     """Points kept at each level (farthest point sampling)."""
     visual_dim: int = 128
     """Irreps channels of the pooled point feature (the paper's 128-dim visual feature)."""
+    landmarks: int = 0
+    """Soft-attention centroids of the first encoder level's nodes given to the U-Net as exact position vectors
+    (point_encoder.Landmarks; this project's addition, 0: none, the paper's encoder)."""
     knn_k: int = 16
     """Neighbours per point in the graph."""
     attention_heads: int = 4
@@ -177,16 +180,18 @@ class E3FlowNetwork(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.points = PointCloudEncoder(cfg.lmax, cfg.encoder_channels, cfg.encoder_points, cfg.visual_dim,
-                                        cfg.knn_k, cfg.attention_heads, cfg.radial_basis, cfg.radial_cutoff)
+                                        cfg.knn_k, cfg.attention_heads, cfg.radial_basis, cfg.radial_cutoff,
+                                        cfg.landmarks)
         self.fusion = Fusion(cfg.fusion, cfg.visual_dim, cfg.image_dim, cfg.attention_heads)
         self.image = ResNet18(cfg.image_dim, cfg.image_width) if self.fusion.uses_image else None
-        self.cond_channels = cfg.n_obs_steps * (cfg.visual_dim + PROPRIO_CHANNELS + cfg.base_position)
+        self.cond_channels = cfg.n_obs_steps * (cfg.visual_dim + cfg.landmarks + PROPRIO_CHANNELS + cfg.base_position)
         self.unet = SphericalTemporalUNet(cfg.lmax, ACTION_CHANNELS, self.cond_channels, cfg.unet_down_dims,
                                           cfg.unet_kernel, cfg.time_dim, cfg.n_times, norm=cfg.unet_norm)
 
     def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, base_pos=None,
                **extra) -> torch.Tensor:
-        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + 4 or 5)). See module docstring.
+        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + landmarks + 4 or 5)). See the
+        module docstring.
 
         point_graph (B, To, G) or None: the first encoder level's graph of each cloud (PointCloudEncoder.forward).
         base_pos (B, 3): the robot base's position, required with ``base_position`` (ignored without).
@@ -197,20 +202,21 @@ class E3FlowNetwork(nn.Module):
             raise ValueError(f"expected {self.cfg.n_obs_steps} observation steps, got {To}")
         flat_center = center.repeat_interleave(To, dim=0)
         graph = None if point_graph is None else point_graph.flatten(0, 1)
-        f = self.points(point_cloud.flatten(0, 1), flat_center, graph)  # (B*To, n, C)
+        f = self.points(point_cloud.flatten(0, 1), flat_center, graph)  # (B*To, n, C + landmarks)
+        f, marks = f.split([self.cfg.visual_dim, self.cfg.landmarks], dim=-1)
         tokens = pooled = None
         if self.image is not None:
             if image is None:
                 raise ValueError(f"fusion {self.cfg.fusion!r} needs the eye-in-hand image")
             tokens, pooled = self.image(image.flatten(0, 1))
-        f = self.fusion(f, tokens, pooled).unflatten(0, (B, To))
+        f = torch.cat([self.fusion(f, tokens, pooled), marks], dim=-1).unflatten(0, (B, To))
         base = None
         if self.cfg.base_position:
             if base_pos is None:
                 raise ValueError("NetworkConfig.base_position needs base_pos, the robot base's position (B, 3)")
             base = (base_pos - center).unsqueeze(1).expand(B, To, 3)
         proprio = proprio_to_irreps(eef_pos - center.unsqueeze(1), eef_rot, gripper, self.cfg.lmax, base)
-        cond = torch.cat([f, proprio], dim=-1)  # (B, To, n, C + 4 or 5)
+        cond = torch.cat([f, proprio], dim=-1)  # (B, To, n, C + landmarks + 4 or 5)
         return cond.transpose(1, 2).flatten(2)
 
     def prepare(self, cond: torch.Tensor) -> list[torch.Tensor]:

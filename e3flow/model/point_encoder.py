@@ -22,6 +22,7 @@ from e3flow.model.irreps import (
     edge_frame_rotation,
     m_major_order,
     num_coefficients,
+    sum_orders,
     wigner_matrix,
 )
 
@@ -252,17 +253,44 @@ class GraphAttentionLevel(nn.Module):
         return self.ffn(h), dst_pos
 
 
+class Landmarks(nn.Module):
+    """K soft-attention centroids of a level's node positions: exact l=1 vectors from the gripper (the origin).
+
+    landmark_k = sum_i w_ik pos_i, with w_k a softmax over the nodes of an MLP of each node's invariants (its l=0
+    channels and the norms of its l >= 1 blocks). The weights are invariant, so each landmark turns with the cloud;
+    being an average of many node positions, it locates, say, the red block's centroid to a few millimetres where
+    the pooled feature only encodes positions through smooth radial functions. This project's addition to the
+    paper's encoder (NetworkConfig.landmarks).
+    """
+
+    def __init__(self, lmax: int, channels: int, k: int, hidden: int = 32):
+        super().__init__()
+        self.lmax, self.k = lmax, k
+        self.mlp = nn.Sequential(nn.Linear((lmax + 1) * channels, hidden), nn.SiLU(), nn.Linear(hidden, k))
+
+    def forward(self, x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """x (B, M, n, C) node features, pos (B, M, 3) -> (B, n, K): the landmarks in the l=1 rows, zero elsewhere."""
+        norms = torch.sqrt(sum_orders(x[..., 1:, :].square(), self.lmax) + 1e-8).flatten(-2)  # (B, M, lmax * C)
+        w = torch.softmax(self.mlp(torch.cat([x[..., 0, :], norms], dim=-1)), dim=1)  # (B, M, K)
+        out = pos.new_zeros(pos.shape[0], num_coefficients(self.lmax), self.k)
+        out[:, 1:4] = pos.transpose(1, 2) @ w  # (B, 3, K)
+        return out
+
+
 class PointCloudEncoder(nn.Module):
-    """Point cloud (+ optional colour) around the gripper -> one global irreps feature.
+    """Point cloud (+ optional colour) around the gripper -> one global irreps feature (+ ``landmarks`` vectors).
 
     Colour is the only type-0 input (a constant when the cloud has none); geometry enters through edge vectors.
     """
 
     def __init__(self, lmax: int = 2, channels=(16, 32, 64, 128, 256), points=(1024, 512, 256, 128, 64),
-                 out_channels: int = 128, k: int = 16, heads: int = 4, radial_basis: int = 128, cutoff: float = 2.0):
+                 out_channels: int = 128, k: int = 16, heads: int = 4, radial_basis: int = 128, cutoff: float = 2.0,
+                 landmarks: int = 0):
         super().__init__()
         assert len(channels) == len(points), "one channel width per level"
         self.lmax, self.out_channels = lmax, out_channels
+        # centroids of the first level's nodes: the most numerous, so the finest positions
+        self.landmarks = Landmarks(lmax, channels[0], landmarks) if landmarks else None
         self.colour = nn.Linear(3, channels[0])
         self.no_colour = nn.Parameter(torch.randn(channels[0]))
         c_in = [channels[0], *channels[:-1]]
@@ -279,7 +307,8 @@ class PointCloudEncoder(nn.Module):
         return m * (1 + min(first.k, num_points - 1))
 
     def forward(self, cloud: torch.Tensor, center: torch.Tensor, graph: torch.Tensor | None = None) -> torch.Tensor:
-        """cloud (B, N, 3 or 6): xyz (+ rgb), center (B, 3): the gripper -> (B, (lmax+1)^2, out_channels).
+        """cloud (B, N, 3 or 6): xyz (+ rgb), center (B, 3): the gripper -> (B, (lmax+1)^2, out_channels + landmarks):
+        the pooled feature, then the :class:`Landmarks` (none by default).
 
         ``graph`` (B, graph_size(N)): the first level's :func:`first_level_graph` of the centred positions, when
         the data has it (DemoDataset); computed here otherwise.
@@ -296,7 +325,10 @@ class PointCloudEncoder(nn.Module):
                 raise ValueError(f"point_graph must be (B, {self.graph_size(N)}) for {N}-point clouds, got "
                                  f"{tuple(graph.shape)}")
             graph = unpack_graph(graph, min(self.levels[0].num_points, N))
+        marks = None
         for i, level in enumerate(self.levels):
             x, pos = level(x, pos, graph if i == 0 else None)
+            if i == 0 and self.landmarks is not None:
+                marks = self.landmarks(x, pos)
         x, _ = self.pool(x, pos)
-        return x[:, 0]
+        return x[:, 0] if marks is None else torch.cat([x[:, 0], marks], dim=-1)
