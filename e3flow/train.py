@@ -254,6 +254,26 @@ def validation_errors(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor, at
             f"{prefix}gripper_mm": 1e3 * float((pred[..., 9] - target[..., 9]).abs().mean())}
 
 
+def image_effect(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor, prefix: str = "valid_") -> dict:
+    """How much the wrist image moves the policy's sampled chunks: the mean change of the executed positions (mm)
+    when each window of the batch gets the next window's wrist image (rolled by one; the same noise), named
+    ``prefix`` + image_effect_mm. 0 says the policy ignores its wrist image; {} for a policy that reads none."""
+    if getattr(policy.network, "image", None) is None or len(noise) < 2:
+        return {}
+    device = next(policy.parameters()).device
+    obs = {k: v for k, v in batch.items() if k != "action"}
+    swapped = dict(obs, robot0_eye_in_hand_image=obs["robot0_eye_in_hand_image"].roll(1, dims=0))
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        was_training = policy.training
+        policy.eval()
+        torch.manual_seed(0)
+        own = policy.predict_action(obs, noise=noise)["action"][..., :3]
+        torch.manual_seed(0)
+        other = policy.predict_action(swapped, noise=noise)["action"][..., :3]
+        policy.train(was_training)
+    return {f"{prefix}image_effect_mm": 1e3 * float((own - other).norm(dim=-1).mean())}
+
+
 def _rng_state() -> dict:
     """torch, numpy and python RNG states in types that ``torch.load(weights_only=True)`` accepts."""
     kind, keys, pos, has_gauss, gauss = np.random.get_state()
@@ -572,6 +592,7 @@ class Trainer:
         if cfg.valid_every and (done or (finished and self.epoch % cfg.valid_every == 0)):
             if self.valid_batch is not None:
                 record.update(validation_errors(self.ema.model, *self.valid_batch))
+                record.update(image_effect(self.ema.model, *self.valid_batch))
             for prefix, (batch, noise, at) in self.event_batches.items():
                 record.update(validation_errors(self.ema.model, batch, noise, at, prefix))
         if cfg.eval_every and (done or (finished and self.epoch % cfg.eval_every == 0)):

@@ -35,6 +35,7 @@ def test_job_validation_selects_best_on_disjoint_seeds(tmp_path):
     result = run_job("stack_blocks", 3, 5.0, 1, out, workers=1, max_eval_steps=4, train_steps=2, valid_episodes=1)
     lines = [json.loads(line) for line in (out / "run" / "log.jsonl").read_text().splitlines()]
     assert "eval_success" in lines[-1] and "valid_pos_mm" in lines[-1]  # validated at the end of training
+    assert lines[-1]["valid_image_effect_mm"] > 0  # its FEM policy's chunks move with the wrist image
     assert (out / "run" / "checkpoints" / "best" / "model.safetensors").is_file() and result["step"] == 2
     with h5py.File(data, "a") as f:
         f["data/demo_1"].attrs["seed"] = VALID_SEED

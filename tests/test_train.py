@@ -16,7 +16,7 @@ from apps.cli import training_seeds
 from e3flow.dataset import DemoDataset
 from e3flow.errors import UserError
 from e3flow.policy import E3FlowPolicy
-from e3flow.train import TrainConfig, Trainer, ema_decay_at, lr_factor, validation_errors
+from e3flow.train import TrainConfig, Trainer, ema_decay_at, image_effect, lr_factor, validation_errors
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -150,6 +150,7 @@ def test_training_lowers_the_loss_resumes_exactly_and_eval_runs(tmp_path):
     assert all(math.isfinite(lines[-1][k]) and lines[-1][k] >= 0 for k in ("valid_pos_mm", "valid_rot_deg"))
     # and at the demos' gripper changes (each demo of make_file closes once), held out and on the training demos
     assert all(math.isfinite(lines[-1][f"{split}_event_pos_mm"]) for split in ("valid", "train"))
+    assert "valid_image_effect_mm" not in lines[-1]  # fusion "none" reads no wrist image (image_effect)
 
     res = subprocess.run([sys.executable, "-m", "apps", "eval", "--checkpoint", str(tmp_path / "run"),
                           "--episodes", "1", "--max-steps", "9", "--record", "1"],
@@ -317,6 +318,22 @@ def test_validation_errors_measure_position_rotation_and_gripper(tmp_path):
     at = validation_errors(policy, batch, torch.zeros(2, 16, 10), at=torch.tensor([0, 2]), prefix="valid_event_")
     assert at["valid_event_pos_mm"] == pytest.approx((5.0 + 13.0) / 2, rel=1e-4)  # steps 0 and 2 alone
     assert at["valid_event_rot_deg"] == pytest.approx(10.0, rel=1e-4)
+
+
+def test_image_effect_is_zero_for_a_policy_blind_to_its_wrist_image(tmp_path):
+    from e3flow.config import E3FlowConfig
+
+    torch.manual_seed(0)
+    ds = DemoDataset(make_file(tmp_path / "d.hdf5"), split="valid")
+    batch = {k: torch.stack([ds[i][k] for i in (0, 7, 12)]) for k in ds[0]}
+    batch["robot0_eye_in_hand_image"][1] = 1 - batch["robot0_eye_in_hand_image"][1]  # three different images
+    noise = torch.randn(3, 16, 10)
+    assert image_effect(E3FlowPolicy(E3FlowConfig_small()), batch, noise) == {}  # fusion "none" reads no image
+    fem = E3FlowPolicy(E3FlowConfig.preset("cpu", fusion="fem"))
+    assert image_effect(fem, batch, noise)["valid_image_effect_mm"] > 0.01  # an untrained FEM policy sees it
+    with torch.no_grad():
+        fem.network.fusion.attn.out_proj.weight.zero_()  # the attention's output no longer depends on the image
+    assert image_effect(fem, batch, noise)["valid_image_effect_mm"] == pytest.approx(0.0, abs=1e-6)
 
 
 def E3FlowConfig_small():
