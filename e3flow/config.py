@@ -78,8 +78,9 @@ class E3FlowConfig(DictConfig):
         return self.num_inference_steps or DEFAULT_STEPS[self.method]
 
     @classmethod
-    def preset(cls, name: str, architecture: str = "e3flow", **overrides) -> "E3FlowConfig":
+    def preset(cls, name: str, architecture: str = "e3flow", network: dict | None = None, **overrides) -> "E3FlowConfig":
         """'paper' or 'cpu' network sizes of ``architecture`` (NetworkConfig.architecture: "e3flow", or the baselines
-        "dp", "dp3"); any field can be overridden (``method="ddpm"``...). The method is not the architecture's:
-        DP's papers sample with DDPM-100 / DDIM-10, DP3 with DDIM-10, so pass ``method`` for their setting."""
-        return cls(network=NetworkConfig.preset(name, architecture=architecture), **overrides)
+        "dp", "dp3"), ``network`` overriding some of them (``{"landmarks": 8}``); any other field can be overridden
+        (``method="ddpm"``...). The method is not the architecture's: DP's papers sample with DDPM-100 / DDIM-10,
+        DP3 with DDIM-10, so pass ``method`` for their setting."""
+        return cls(network=NetworkConfig.preset(name, architecture=architecture, **(network or {})), **overrides)

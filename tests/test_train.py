@@ -385,3 +385,17 @@ def test_training_seeds_are_the_runs_own_demos(tmp_path):
     assert len(names) == 3 and names != DemoDataset.names_in(data, "train")[:3]  # a seeded subset, not the first 3
     # make_file's demo_i has seed i
     assert training_seeds(run, 2) == [int(n.split("_")[-1]) for n in names[:2]]
+
+
+def test_landmarks_setting_reaches_the_saved_policy_and_bad_values_are_refused(tmp_path):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = dict(data=str(data), batch_size=8, warmup_steps=1, fusion="none", augment=False, max_steps=1, valid_every=0)
+    Trainer(TrainConfig(**cfg, out=str(tmp_path / "run"), landmarks=2)).train()
+    saved = E3FlowPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "last")
+    assert saved.config.network.landmarks == 2 and saved.network.points.landmarks.k == 2
+    assert Trainer(TrainConfig(**cfg, out=str(tmp_path / "preset"))).policy.config.network.landmarks == 0  # the cpu preset's
+    with pytest.raises(ValueError, match="TrainConfig.landmarks must be >= 0"):
+        TrainConfig(landmarks=-1)
+    with pytest.raises(ValueError, match="architecture 'dp'"):
+        TrainConfig(architecture="dp", landmarks=2)
