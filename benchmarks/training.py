@@ -23,8 +23,9 @@ from pathlib import Path
 import torch
 
 #: NetworkConfig overrides that make this checkout's network the baseline's (2026-12-15 main, 82f2f72): its U-Net
-#: normalised each time step alone; the default is now statistics over the sequence (same parameters, same cost)
-SAME_NETWORK = {"unet_norm": "step"}
+#: normalised each time step alone (the default is now statistics over the sequence: same parameters, same cost),
+#: and its cpu preset had no landmarks (8 since 2026-12-21)
+SAME_NETWORK = {"unet_norm": "step", "landmarks": 0}
 #: cpu at the default job's batch, paper at the largest batch that trains in seconds per step here
 BATCHES = {"cpu": 16, "paper": 2}
 

@@ -394,7 +394,8 @@ def test_landmarks_setting_reaches_the_saved_policy_and_bad_values_are_refused(t
     Trainer(TrainConfig(**cfg, out=str(tmp_path / "run"), landmarks=2)).train()
     saved = E3FlowPolicy.from_pretrained(tmp_path / "run" / "checkpoints" / "last")
     assert saved.config.network.landmarks == 2 and saved.network.points.landmarks.k == 2
-    assert Trainer(TrainConfig(**cfg, out=str(tmp_path / "preset"))).policy.config.network.landmarks == 0  # the cpu preset's
+    assert Trainer(TrainConfig(**cfg, out=str(tmp_path / "preset"))).policy.config.network.landmarks == 8  # the cpu preset's
+    assert Trainer(TrainConfig(**cfg, out=str(tmp_path / "none"), landmarks=0)).policy.network.points.landmarks is None
     with pytest.raises(ValueError, match="TrainConfig.landmarks must be >= 0"):
         TrainConfig(landmarks=-1)
     with pytest.raises(ValueError, match="architecture 'dp'"):

@@ -37,8 +37,11 @@ PRESETS = {
     "paper": {},  # the predecessor's sizes
     # cpu: per-op overhead, not arithmetic, bounds small layers on 2 cores, so fewer points in the
     # first (most numerous) level and two U-Net levels instead of three (RF-10 0.28 s -> 0.14 s).
+    # 8 landmarks: StackBlocks 6/50 -> 25/50 at half the steps (docs/results.md, 2026-12-21); the paper preset
+    # keeps the paper's encoder.
     "cpu": dict(encoder_channels=(8, 16, 16, 32, 32), encoder_points=(256, 128, 64, 32, 16),
-                visual_dim=32, radial_basis=32, image_width=16, image_dim=32, unet_down_dims=(32, 64), time_dim=32),
+                visual_dim=32, radial_basis=32, image_width=16, image_dim=32, unet_down_dims=(32, 64), time_dim=32,
+                landmarks=8),
 }
 #: the networks NetworkConfig.architecture names
 ARCHITECTURES = ("e3flow", "dp", "dp3")
