@@ -40,7 +40,7 @@ def test_cpu_presets_predict_action_shapes(arch, cls):
     out = policy.predict_action(baseline_obs(B=2, N=1024))
     assert out["action"].shape == (2, 8, 10) and out["action_pred"].shape == (2, 16, 10)
     assert torch.isfinite(out["action_pred"]).all()
-    # the cpu presets are sized to E3Flow's cpu preset (2.24 M parameters): within 10 %
+    # the cpu presets are sized to E3Flow's cpu preset (2.28 M parameters): within 10 %
     e3flow = sum(p.numel() for p in make_network(NetworkConfig.preset("cpu")).parameters())
     assert abs(sum(p.numel() for p in policy.network.parameters()) / e3flow - 1) < 0.1
 

@@ -47,7 +47,7 @@ PRESETS = {
 ARCHITECTURES = ("e3flow", "dp", "dp3")
 #: DP (Chi et al.), sizes of its image configuration: ResNet-18 (width 64) per camera, 32 spatial-softmax keypoints
 #: -> 64 features, ConditionalUnet1D (256, 512, 1024), kernel 5, diffusion-step embedding 128. cpu: matched to
-#: E3Flow's cpu preset (encoder 0.99 M, U-Net 1.25 M): measured with OMP_NUM_THREADS=1, see docs/policy.md
+#: E3Flow's cpu preset (encoder 0.99 M, U-Net 1.29 M): measured with OMP_NUM_THREADS=1, see docs/policy.md
 DP_PRESETS = {
     "paper": dict(architecture="dp", image_width=64, image_dim=64, spatial_keypoints=32,
                   unet_down_dims=(256, 512, 1024), unet_kernel=5, time_dim=128),
@@ -61,7 +61,7 @@ DP3_PRESETS = {
     "paper": dict(architecture="dp3", point_mlp=(64, 128, 256), point_dim=64, state_dim=64,
                   unet_down_dims=(512, 1024, 2048), unet_kernel=5, time_dim=128),
     "cpu": dict(architecture="dp3", point_mlp=(64, 128, 256), point_dim=64, state_dim=64,
-                unet_down_dims=(80, 160), unet_kernel=5, time_dim=32),
+                unet_down_dims=(84, 168), unet_kernel=5, time_dim=32),
 }
 #: fields added to NetworkConfig after checkpoints were saved, with the value those checkpoints' networks had
 FIELDS_ADDED_SINCE = {"base_position": False, "landmarks": 0}
