@@ -232,6 +232,19 @@ def lr_factor(step: int, warmup: int, total_steps: int | None = None, time_fract
 
 
 @torch.no_grad()
+def sampled_actions(policy: E3FlowPolicy, obs: dict, noise: torch.Tensor) -> torch.Tensor:
+    """The executed actions the policy samples from ``obs`` with fixed initial noise, in eval mode, seeded, and
+    leaving the caller's random stream and the policy's mode as they were (DDPM's step noise is seeded)."""
+    device = next(policy.parameters()).device
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(0)
+        was_training = policy.training
+        policy.eval()
+        pred = policy.predict_action(obs, noise=noise)["action"]
+        policy.train(was_training)
+    return pred
+
+
 def validation_errors(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor, at: torch.Tensor | None = None,
                       prefix: str = "valid_") -> dict:
     """Open-loop errors of the policy's sampled chunks on a fixed batch of windows (obs + "action"), with fixed
@@ -240,13 +253,7 @@ def validation_errors(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor, at
     Gram-Schmidt frames of contract.actions.action_to_matrix) and gripper error (finger opening, mm), named
     ``prefix`` + pos_mm, rot_deg, gripper_mm. The caller's random stream is left as it was (DDPM's step noise is
     seeded)."""
-    device = next(policy.parameters()).device
-    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        torch.manual_seed(0)
-        was_training = policy.training
-        policy.eval()
-        pred = policy.predict_action({k: v for k, v in batch.items() if k != "action"}, noise=noise)["action"]
-        policy.train(was_training)
+    pred = sampled_actions(policy, {k: v for k, v in batch.items() if k != "action"}, noise)
     start = policy.config.n_obs_steps - 1
     target = batch["action"][:, start: start + pred.shape[1]].to(pred)
     if at is not None:
@@ -265,17 +272,9 @@ def image_effect(policy: E3FlowPolicy, batch: dict, noise: torch.Tensor, prefix:
     ``prefix`` + image_effect_mm. 0 says the policy ignores its wrist image; {} for a policy that reads none."""
     if getattr(policy.network, "image", None) is None or len(noise) < 2:
         return {}
-    device = next(policy.parameters()).device
     obs = {k: v for k, v in batch.items() if k != "action"}
     swapped = dict(obs, robot0_eye_in_hand_image=obs["robot0_eye_in_hand_image"].roll(1, dims=0))
-    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
-        was_training = policy.training
-        policy.eval()
-        torch.manual_seed(0)
-        own = policy.predict_action(obs, noise=noise)["action"][..., :3]
-        torch.manual_seed(0)
-        other = policy.predict_action(swapped, noise=noise)["action"][..., :3]
-        policy.train(was_training)
+    own, other = (sampled_actions(policy, o, noise)[..., :3] for o in (obs, swapped))
     return {f"{prefix}image_effect_mm": 1e3 * float((own - other).norm(dim=-1).mean())}
 
 
