@@ -22,7 +22,7 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import JOB_LR, JOB_OBS_STEPS, collection_seeds, run_job
+from apps.job import JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, collection_seeds, run_job
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
 from e3flow.dataset import DemoDataset, read_hdf5
@@ -169,6 +169,10 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     # 2 processes (2.3 min): about 52 min on a 2-core machine
     p.add_argument("--task", default="storing_toys")
     p.add_argument("--demos", type=int, default=50)
+    p.add_argument("--noise-pos", type=float, default=JOB_NOISE_POS,
+                   help="the demos' execution noise (DART), m (default: %(default)s; 0 with --noise-rot-deg 0: none)")
+    p.add_argument("--noise-rot-deg", type=float, default=JOB_NOISE_ROT_DEG,
+                   help="the demos' rotation execution noise, deg (default: %(default)s)")
     p.add_argument("--train-minutes", type=float, default=45.0)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)
@@ -186,7 +190,7 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
 def _job(args: argparse.Namespace) -> int:
     run_job(args.task, args.demos, args.train_minutes, args.episodes, Path(args.out), args.workers,
             max_eval_steps=args.max_eval_steps, train_steps=args.train_steps, valid_episodes=args.valid_episodes,
-            lr=args.lr, n_obs_steps=args.n_obs_steps)
+            lr=args.lr, n_obs_steps=args.n_obs_steps, noise_pos=args.noise_pos, noise_rot_deg=args.noise_rot_deg)
     return 0
 
 

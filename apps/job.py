@@ -1,6 +1,7 @@
 """The default end-to-end job: collect demos on a twin task -> train -> evaluate -> a short markdown report.
 
-    e3flow job [--task storing_toys] [--demos 50] [--train-minutes 45] [--episodes 20] [--out runs/default_job]
+    e3flow job [--task storing_toys] [--demos 50] [--noise-pos 0.006 --noise-rot-deg 3] [--train-minutes 45]
+               [--episodes 20] [--out runs/default_job]
 
 Every stage resumes: the demo file is reused when complete, training continues from its last checkpoint.
 The report states the success rate it measured, whatever it is.
@@ -30,8 +31,13 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the job's peak learning rate: with its schedule over the time budget (TrainConfig docs), measured on 8 fixed
 #: windows of a StackBlocks file (docs/training.md); 1e-4 leaves a 30-minute run far from fitted
 JOB_LR = 3e-3
-#: observation steps the job's policy reads (TrainConfig.n_obs_steps)
-JOB_OBS_STEPS = 2
+#: observation steps the job's policy reads (TrainConfig.n_obs_steps): one beat two on StoringToys and StackBlocks
+#: (docs/results.md, 2026-12-18)
+JOB_OBS_STEPS = 1
+#: the demos' execution noise (DART, envs/collect.py --noise-pos/--noise-rot-deg): the policy sees the states its
+#: own errors lead to and the expert's way back (StoringToys 9/50 -> 12/50 at equal steps, 44 vs 29 of 50 grasped)
+JOB_NOISE_POS = 0.006
+JOB_NOISE_ROT_DEG = 3.0
 #: epochs between the twin validations that select checkpoints/best (when valid_episodes > 0)
 VALID_EVERY = 2
 
@@ -40,6 +46,12 @@ def collection_seeds(data: Path, names: list[str] | None = None) -> list[int]:
     """The episode seeds of a demonstration file's demos ``names`` (default: all; their data/demo_i ``seed``)."""
     with h5py.File(data, "r") as f:
         return [int(f["data"][name].attrs["seed"]) for name in (names or list(f["data"]))]
+
+
+def demo_file(out: Path, task: str, demos: int, noise_pos: float, noise_rot_deg: float) -> Path:
+    """The job's demo file: its name says whether the demos carry execution noise, so a file collected without
+    it is never reused for a job with it (or the reverse)."""
+    return out / f"{task}_{demos}demos{'_dart' if noise_pos or noise_rot_deg else ''}.hdf5"
 
 
 def loss_curve(log: Path, png: Path) -> None:
@@ -57,16 +69,18 @@ def loss_curve(log: Path, png: Path) -> None:
 
 def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Path, workers: int = 2,
             preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None,
-            valid_episodes: int = 0, lr: float = JOB_LR, n_obs_steps: int = JOB_OBS_STEPS) -> dict:
+            valid_episodes: int = 0, lr: float = JOB_LR, n_obs_steps: int = JOB_OBS_STEPS,
+            noise_pos: float = JOB_NOISE_POS, noise_rot_deg: float = JOB_NOISE_ROT_DEG) -> dict:
     """``valid_episodes`` > 0: every VALID_EVERY epochs and at the end of training, that many twin episodes from
     VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last."""
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
-    data = out / f"{task}_{demos}demos.hdf5"
+    data = demo_file(out, task, demos, noise_pos, noise_rot_deg)
     t0 = time.monotonic()
     if not data.is_file():
         subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task, "--num-demos", str(demos),
-                        "--workers", str(workers), "--out", str(data)], check=True)
+                        "--workers", str(workers), "--noise-pos", str(noise_pos), "--noise-rot-deg", str(noise_rot_deg),
+                        "--out", str(data)], check=True)
     timings["collect_s"] = round(time.monotonic() - t0, 1)
 
     t0 = time.monotonic()
@@ -93,9 +107,11 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
 
     loss_curve(run / "log.jsonl", out / "loss.png")
     report = out / "report.md"
+    noise = f" with execution noise ({noise_pos * 1000:g} mm, {noise_rot_deg:g} deg)" if noise_pos or noise_rot_deg \
+        else ""
     report.write_text(
         f"# E3Flow default job: {TASK_ENVS[task]}\n\n"
-        f"- demonstrations: {demos} scripted, `{data.name}`\n"
+        f"- demonstrations: {demos} scripted{noise}, `{data.name}`\n"
         f"- training: {preset} preset, {trained['step']} optimizer steps ({trained['epoch']} epochs) in "
         f"{timings['train_s']:.0f} s\n"
         f"- evaluation: {episodes} episodes from fixed seeds; **success rate {summary['success_rate']:.0%}**, "
