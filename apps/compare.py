@@ -6,8 +6,9 @@ one results table (``table.md`` + ``results.json``).
 
 Layout under OUT:
 
-- ``data/<task>_<N>demos.hdf5``: N scripted demos per twin task (envs/collect.py), N chosen so that the file's
-  training split (collect keeps ~10% as held-out ``mask/valid``) holds max(--demos) demos; a complete file is reused,
+- ``data/<task>_<N>demos_dart.hdf5``: N scripted demos per twin task with the job's execution noise (envs/collect.py,
+  apps/job.py), N chosen so that the file's training split (collect keeps ~10% as held-out ``mask/valid``) holds
+  max(--demos) demos; a complete file is reused,
   and a cell that has started keeps the file it started on (its train_config.json);
 - ``runs/<task>/<method>/<demos>demos_seed<seed>/``: the trainer's run folder (resumes from checkpoints/last),
   ``trained.json`` once its budget is spent (written atomically; the cell is not trained again for the same budget),
@@ -41,7 +42,7 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import JOB_LR, ROOT, collection_seeds
+from apps.job import JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, ROOT, collection_seeds, demo_file
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
@@ -258,8 +259,8 @@ def has_head_image(data: Path) -> bool:
 def twin_files(out: Path, task: Task) -> dict[int, Path]:
     """Complete demo files of a twin task under OUT/data (collect writes atomically): demos in the file -> path."""
     found = {}
-    for path in sorted((out / "data").glob(f"{task.name}_*demos.hdf5")):
-        m = re.fullmatch(rf"{re.escape(task.name)}_(\d+)demos\.hdf5", path.name)
+    for path in sorted((out / "data").glob(f"{task.name}_*demos_dart.hdf5")):
+        m = re.fullmatch(rf"{re.escape(task.name)}_(\d+)demos_dart\.hdf5", path.name)  # the job's DART demos
         if m:
             found[int(m[1])] = path
     return found
@@ -275,7 +276,7 @@ def prepare_data(spec: Spec, task: Task) -> Path:
         if len(train_split(path)) >= need:
             return path
     n = demos_to_collect(need)
-    data = spec.out / "data" / f"{task.name}_{n}demos.hdf5"
+    data = demo_file(spec.out / "data", task.name, n, JOB_NOISE_POS, JOB_NOISE_ROT_DEG)
     if spec.shard[1] > 1:  # the shards of a job array would race for the same file
         raise UserError(f"--shard {spec.shard[0]}/{spec.shard[1]}: no {task.name} demo file with {need} training demos "
                         f"under {spec.out / 'data'}; collect it first (the same command with --collect-only)")
@@ -283,7 +284,8 @@ def prepare_data(spec: Spec, task: Task) -> Path:
     print(f"compare: collecting {n} {task.name} demos ({need} for training, {valid_count(n)} held out) -> {data}",
           flush=True)
     subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task.name, "--num-demos", str(n),
-                    "--workers", str(spec.workers), "--out", str(data)], check=True)
+                    "--workers", str(spec.workers), "--noise-pos", str(JOB_NOISE_POS),
+                    "--noise-rot-deg", str(JOB_NOISE_ROT_DEG), "--out", str(data)], check=True)
     return data
 
 
@@ -308,8 +310,8 @@ def train_config(spec: Spec, cell: Cell, data: Path) -> TrainConfig:
     """The cell's TrainConfig: the default job's recipe (apps/job.py), its budget, and the method's overrides."""
     return TrainConfig(task=cell.task.name, data=str(data), out=str(cell.folder(spec.out)), preset=spec.preset,
                        seed=cell.seed, n_demos=cell.demos, lr=spec.lr, batch_size=16, warmup_steps=50,
-                       checkpoint_every=1, max_minutes=spec.train_minutes, max_steps=spec.train_steps, epochs=10_000,
-                       device=spec.device, **METHODS[cell.method].overrides)
+                       n_obs_steps=JOB_OBS_STEPS, checkpoint_every=1, max_minutes=spec.train_minutes,
+                       max_steps=spec.train_steps, epochs=10_000, device=spec.device, **METHODS[cell.method].overrides)
 
 
 def cell_data(spec: Spec, cell: Cell, data: Path) -> Path:

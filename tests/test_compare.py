@@ -12,6 +12,7 @@ import pytest
 
 from apps import compare
 from apps.cli import build_parser
+from apps.job import JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, demo_file
 from e3flow.errors import UserError
 from envs.seeds import EVAL_SEED
 
@@ -28,9 +29,10 @@ def spec(out: Path, **kw) -> compare.Spec:
 @pytest.fixture(scope="module")
 def storing_toys_file(tmp_path_factory) -> Path:
     """Two scripted StoringToys demos (one for training, one held out): the file compare collects for --demos 1."""
-    path = tmp_path_factory.mktemp("compare_data") / "storing_toys_2demos.hdf5"
+    path = demo_file(tmp_path_factory.mktemp("compare_data"), "storing_toys", 2, JOB_NOISE_POS, JOB_NOISE_ROT_DEG)
     subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", "storing_toys", "--num-demos", "2",
-                    "--workers", "1", "--out", str(path)], check=True, cwd=ROOT, capture_output=True, timeout=300)
+                    "--workers", "1", "--noise-pos", str(JOB_NOISE_POS), "--noise-rot-deg", str(JOB_NOISE_ROT_DEG),
+                    "--out", str(path)], check=True, cwd=ROOT, capture_output=True, timeout=300)
     return path
 
 
@@ -48,6 +50,7 @@ def test_method_table_maps_to_train_config_values(tmp_path):
     assert (cfg["dp3"].architecture, cfg["dp3"].method) == ("dp3", "ddim")
     for c in cfg.values():  # the default job's recipe, the cell's subset, seed and budget
         assert (c.batch_size, c.lr, c.warmup_steps, c.checkpoint_every, c.epochs) == (16, 3e-3, 50, 1, 10_000)
+        assert c.n_obs_steps == JOB_OBS_STEPS == 1
         assert (c.n_demos, c.seed, c.max_minutes, c.max_steps, c.preset) == (10, 2, 30.0, None, "cpu")
         assert c.out.endswith("runs/storing_toys/" + c.out.split("/")[-2] + "/10demos_seed2")
     # the file's training split holds the largest demo count (collect holds ~10% out)
