@@ -164,9 +164,9 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _job_arguments(p: argparse.ArgumentParser) -> None:
-    # StoringToys: one pick and place into a wide bowl, the shortest demos (collected in 2.5 min), the task on
+    # StoringToys: one pick and place into a wide bowl, the shortest demos (50 DART demos in 7.6 min), the task on
     # which a trained policy first succeeded (README, "Learning"); 45 min of training, 20 evaluation episodes in
-    # 2 processes (2.3 min): about 52 min on a 2-core machine
+    # 2 processes (1.8 min): 55 min on a 2-core machine (2026-12-21)
     p.add_argument("--task", default="storing_toys")
     p.add_argument("--demos", type=int, default=50)
     p.add_argument("--noise-pos", type=float, default=JOB_NOISE_POS,
