@@ -42,7 +42,8 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, ROOT, collection_seeds, demo_file
+from apps.job import (JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, ROOT, collection_seeds, demo_file,
+                      noise_suffix)
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
@@ -197,6 +198,8 @@ class Spec(NamedTuple):
     max_eval_steps: int | None = None
     record: int = 0
     shard: tuple[int, int] = (0, 1)
+    noise_pos: float = JOB_NOISE_POS  # the demos' execution noise (envs/collect.py --noise-pos, --noise-rot-deg)
+    noise_rot_deg: float = JOB_NOISE_ROT_DEG
 
     @property
     def budget(self) -> str:
@@ -215,6 +218,9 @@ def spec_from_args(args: argparse.Namespace) -> Spec:
                                ("--record", args.record, 0), ("--max-eval-steps", args.max_eval_steps, 1)):
         if value is not None and value < low:
             raise UserError(f"{option} {value}: must be at least {low}")
+    for option, value in (("--noise-pos", args.noise_pos), ("--noise-rot-deg", args.noise_rot_deg)):
+        if not (math.isfinite(value) and value >= 0):
+            raise UserError(f"{option} {value}: must be >= 0 (0 and 0: demos without execution noise)")
     if not (math.isfinite(args.lr) and args.lr > 0):
         raise UserError(f"--lr {args.lr}: must be > 0")
     if args.preset not in CHOICES["preset"]:
@@ -227,7 +233,7 @@ def spec_from_args(args: argparse.Namespace) -> Spec:
                 tilts=parse_numbers("--tilt-deg", args.tilt_deg, float), train_minutes=minutes, train_steps=steps,
                 episodes=args.episodes, out=Path(args.out), workers=args.workers, preset=args.preset, lr=args.lr,
                 device=args.device, max_eval_steps=args.max_eval_steps, record=args.record,
-                shard=(int(match[1]), int(match[2])))
+                shard=(int(match[1]), int(match[2])), noise_pos=args.noise_pos, noise_rot_deg=args.noise_rot_deg)
 
 
 # ---- data ----------------------------------------------------------------------------------------------------
@@ -256,11 +262,13 @@ def has_head_image(data: Path) -> bool:
         return all("obs/head_image" in f["data"][name] for name in f["data"])
 
 
-def twin_files(out: Path, task: Task) -> dict[int, Path]:
-    """Complete demo files of a twin task under OUT/data (collect writes atomically): demos in the file -> path."""
+def twin_files(spec: Spec, task: Task) -> dict[int, Path]:
+    """Complete demo files of a twin task under OUT/data with the spec's execution noise (collect writes
+    atomically; apps.job.demo_file names them): demos in the file -> path."""
+    suffix = noise_suffix(spec.noise_pos, spec.noise_rot_deg)
     found = {}
-    for path in sorted((out / "data").glob(f"{task.name}_*demos_dart.hdf5")):
-        m = re.fullmatch(rf"{re.escape(task.name)}_(\d+)demos_dart\.hdf5", path.name)  # the job's DART demos
+    for path in sorted((spec.out / "data").glob(f"{task.name}_*demos{suffix}.hdf5")):
+        m = re.fullmatch(rf"{re.escape(task.name)}_(\d+)demos{suffix}\.hdf5", path.name)
         if m:
             found[int(m[1])] = path
     return found
@@ -272,11 +280,11 @@ def prepare_data(spec: Spec, task: Task) -> Path:
     if task.mimicgen_file is not None:
         return task.mimicgen_file
     need = max(spec.demos)
-    for n, path in sorted(twin_files(spec.out, task).items(), reverse=True):
+    for n, path in sorted(twin_files(spec, task).items(), reverse=True):
         if len(train_split(path)) >= need:
             return path
     n = demos_to_collect(need)
-    data = demo_file(spec.out / "data", task.name, n, JOB_NOISE_POS, JOB_NOISE_ROT_DEG)
+    data = demo_file(spec.out / "data", task.name, n, spec.noise_pos, spec.noise_rot_deg)
     if spec.shard[1] > 1:  # the shards of a job array would race for the same file
         raise UserError(f"--shard {spec.shard[0]}/{spec.shard[1]}: no {task.name} demo file with {need} training demos "
                         f"under {spec.out / 'data'}; collect it first (the same command with --collect-only)")
@@ -284,8 +292,8 @@ def prepare_data(spec: Spec, task: Task) -> Path:
     print(f"compare: collecting {n} {task.name} demos ({need} for training, {valid_count(n)} held out) -> {data}",
           flush=True)
     subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task.name, "--num-demos", str(n),
-                    "--workers", str(spec.workers), "--noise-pos", str(JOB_NOISE_POS),
-                    "--noise-rot-deg", str(JOB_NOISE_ROT_DEG), "--out", str(data)], check=True)
+                    "--workers", str(spec.workers), "--noise-pos", str(spec.noise_pos),
+                    "--noise-rot-deg", str(spec.noise_rot_deg), "--out", str(data)], check=True)
     return data
 
 
@@ -699,7 +707,7 @@ def run_compare(spec: Spec, collect_only: bool = False, table_only: bool = False
     data = {}
     for task in spec.tasks:
         if table_only:
-            files = twin_files(spec.out, task)
+            files = twin_files(spec, task)
             if task.mimicgen_file is not None:
                 data[task.slug] = task.mimicgen_file
             elif files:
@@ -745,6 +753,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="results/compare")
     p.add_argument("--workers", type=int, default=2, help="processes collecting demos and running episodes")
     p.add_argument("--preset", default="cpu", help="network preset: cpu or paper (default: %(default)s)")
+    p.add_argument("--noise-pos", type=float, default=JOB_NOISE_POS,
+                   help="the demos' execution noise (DART), m (default: the job's, %(default)s; 0 and "
+                        "--noise-rot-deg 0: none - BottlePlace's and Assembly's experts fail most episodes with the "
+                        "job's noise)")
+    p.add_argument("--noise-rot-deg", type=float, default=JOB_NOISE_ROT_DEG,
+                   help="the demos' rotation execution noise, deg (default: %(default)s)")
     p.add_argument("--lr", type=float, default=JOB_LR, help="peak learning rate (default: %(default)s)")
     p.add_argument("--device", default="auto", help="training and evaluation device (auto: CUDA when present)")
     p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")

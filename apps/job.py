@@ -51,7 +51,12 @@ def collection_seeds(data: Path, names: list[str] | None = None) -> list[int]:
 def demo_file(out: Path, task: str, demos: int, noise_pos: float, noise_rot_deg: float) -> Path:
     """The job's demo file: its name says whether the demos carry execution noise, so a file collected without
     it is never reused for a job with it (or the reverse)."""
-    return out / f"{task}_{demos}demos{'_dart' if noise_pos or noise_rot_deg else ''}.hdf5"
+    return out / f"{task}_{demos}demos{noise_suffix(noise_pos, noise_rot_deg)}.hdf5"
+
+
+def noise_suffix(noise_pos: float, noise_rot_deg: float) -> str:
+    """What the name of a demo file collected with this execution noise ends with before ``.hdf5``."""
+    return "_dart" if noise_pos or noise_rot_deg else ""
 
 
 def loss_curve(log: Path, png: Path) -> None:

@@ -66,11 +66,22 @@ def test_method_table_maps_to_train_config_values(tmp_path):
     (["--tilt-deg", "0,ten"], "'ten' is not a number"),
     (["--train-steps", "0"], "--train-steps 0"),
     (["--episodes", "0"], "--episodes 0"),
+    (["--noise-pos", "-0.001"], "--noise-pos -0.001: must be >= 0"),
 ])
 def test_bad_input_is_one_clear_error(argv, message, tmp_path):
     args = build_parser().parse_args(["compare", *argv, "--out", str(tmp_path)])
     with pytest.raises(UserError, match=message):
         compare.spec_from_args(args)
+
+
+def test_demo_files_are_found_by_their_execution_noise(tmp_path):
+    """A file collected without noise is not reused for cells with it, nor the reverse."""
+    (tmp_path / "data").mkdir()
+    for n, noise in ((56, JOB_NOISE_POS), (12, 0.0)):
+        demo_file(tmp_path / "data", "storing_toys", n, noise, noise).write_bytes(b"")
+    task = compare.parse_tasks("storing_toys")[0]
+    assert list(compare.twin_files(spec(tmp_path), task)) == [56]
+    assert list(compare.twin_files(spec(tmp_path, noise_pos=0.0, noise_rot_deg=0.0), task)) == [12]
 
 
 def test_a_shard_does_not_collect(tmp_path, monkeypatch):
