@@ -170,7 +170,8 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="storing_toys")
     p.add_argument("--demos", type=int, default=50)
     p.add_argument("--noise-pos", type=float, default=JOB_NOISE_POS,
-                   help="the demos' execution noise (DART), m (default: %(default)s; 0 with --noise-rot-deg 0: none)")
+                   help="the demos' execution noise (DART), m (default: %(default)s; 0 with --noise-rot-deg 0: "
+                        "none, as BottlePlace and Assembly need: their experts fail most episodes with it)")
     p.add_argument("--noise-rot-deg", type=float, default=JOB_NOISE_ROT_DEG,
                    help="the demos' rotation execution noise, deg (default: %(default)s)")
     p.add_argument("--train-minutes", type=float, default=45.0)

@@ -42,8 +42,8 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import (JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, ROOT, collection_seeds, demo_file,
-                      noise_suffix)
+from apps.job import (JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, ROOT, collection_seeds,
+                      demo_file_path, noise_suffix)
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
@@ -264,7 +264,7 @@ def has_head_image(data: Path) -> bool:
 
 def twin_files(spec: Spec, task: Task) -> dict[int, Path]:
     """Complete demo files of a twin task under OUT/data with the spec's execution noise (collect writes
-    atomically; apps.job.demo_file names them): demos in the file -> path."""
+    atomically; apps.job.demo_file_path names them): demos in the file -> path."""
     suffix = noise_suffix(spec.noise_pos, spec.noise_rot_deg)
     found = {}
     for path in sorted((spec.out / "data").glob(f"{task.name}_*demos{suffix}.hdf5")):
@@ -284,7 +284,7 @@ def prepare_data(spec: Spec, task: Task) -> Path:
         if len(train_split(path)) >= need:
             return path
     n = demos_to_collect(need)
-    data = demo_file(spec.out / "data", task.name, n, spec.noise_pos, spec.noise_rot_deg)
+    data = demo_file_path(spec.out / "data", task.name, n, spec.noise_pos, spec.noise_rot_deg)
     if spec.shard[1] > 1:  # the shards of a job array would race for the same file
         raise UserError(f"--shard {spec.shard[0]}/{spec.shard[1]}: no {task.name} demo file with {need} training demos "
                         f"under {spec.out / 'data'}; collect it first (the same command with --collect-only)")

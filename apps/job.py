@@ -48,7 +48,7 @@ def collection_seeds(data: Path, names: list[str] | None = None) -> list[int]:
         return [int(f["data"][name].attrs["seed"]) for name in (names or list(f["data"]))]
 
 
-def demo_file(out: Path, task: str, demos: int, noise_pos: float, noise_rot_deg: float) -> Path:
+def demo_file_path(out: Path, task: str, demos: int, noise_pos: float, noise_rot_deg: float) -> Path:
     """The job's demo file: its name says whether the demos carry execution noise, so a file collected without
     it is never reused for a job with it (or the reverse)."""
     return out / f"{task}_{demos}demos{noise_suffix(noise_pos, noise_rot_deg)}.hdf5"
@@ -80,7 +80,7 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
     VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last."""
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
-    data = demo_file(out, task, demos, noise_pos, noise_rot_deg)
+    data = demo_file_path(out, task, demos, noise_pos, noise_rot_deg)
     t0 = time.monotonic()
     if not data.is_file():
         subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task, "--num-demos", str(demos),

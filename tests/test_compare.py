@@ -12,7 +12,7 @@ import pytest
 
 from apps import compare
 from apps.cli import build_parser
-from apps.job import JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, demo_file
+from apps.job import JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, demo_file_path
 from e3flow.errors import UserError
 from envs.seeds import EVAL_SEED
 
@@ -29,7 +29,8 @@ def spec(out: Path, **kw) -> compare.Spec:
 @pytest.fixture(scope="module")
 def storing_toys_file(tmp_path_factory) -> Path:
     """Two scripted StoringToys demos (one for training, one held out): the file compare collects for --demos 1."""
-    path = demo_file(tmp_path_factory.mktemp("compare_data"), "storing_toys", 2, JOB_NOISE_POS, JOB_NOISE_ROT_DEG)
+    folder = tmp_path_factory.mktemp("compare_data")
+    path = demo_file_path(folder, "storing_toys", 2, JOB_NOISE_POS, JOB_NOISE_ROT_DEG)
     subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", "storing_toys", "--num-demos", "2",
                     "--workers", "1", "--noise-pos", str(JOB_NOISE_POS), "--noise-rot-deg", str(JOB_NOISE_ROT_DEG),
                     "--out", str(path)], check=True, cwd=ROOT, capture_output=True, timeout=300)
@@ -78,7 +79,7 @@ def test_demo_files_are_found_by_their_execution_noise(tmp_path):
     """A file collected without noise is not reused for cells with it, nor the reverse."""
     (tmp_path / "data").mkdir()
     for n, noise in ((56, JOB_NOISE_POS), (12, 0.0)):
-        demo_file(tmp_path / "data", "storing_toys", n, noise, noise).write_bytes(b"")
+        demo_file_path(tmp_path / "data", "storing_toys", n, noise, noise).write_bytes(b"")
     task = compare.parse_tasks("storing_toys")[0]
     assert list(compare.twin_files(spec(tmp_path), task)) == [56]
     assert list(compare.twin_files(spec(tmp_path, noise_pos=0.0, noise_rot_deg=0.0), task)) == [12]
