@@ -32,8 +32,6 @@ import math
 import platform
 import os
 import re
-import subprocess
-import sys
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -42,8 +40,8 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import (JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, ROOT, collection_seeds,
-                      demo_file_path, noise_suffix)
+from apps.job import (JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, collect_demos,
+                      collection_seeds, demo_file_path, noise_suffix)
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
@@ -291,9 +289,7 @@ def prepare_data(spec: Spec, task: Task) -> Path:
     data.parent.mkdir(parents=True, exist_ok=True)
     print(f"compare: collecting {n} {task.name} demos ({need} for training, {valid_count(n)} held out) -> {data}",
           flush=True)
-    subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task.name, "--num-demos", str(n),
-                    "--workers", str(spec.workers), "--noise-pos", str(spec.noise_pos),
-                    "--noise-rot-deg", str(spec.noise_rot_deg), "--out", str(data)], check=True)
+    collect_demos(task.name, n, data, spec.workers, spec.noise_pos, spec.noise_rot_deg)
     return data
 
 

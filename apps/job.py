@@ -59,6 +59,13 @@ def noise_suffix(noise_pos: float, noise_rot_deg: float) -> str:
     return "_dart" if noise_pos or noise_rot_deg else ""
 
 
+def collect_demos(task: str, demos: int, out: Path, workers: int, noise_pos: float, noise_rot_deg: float) -> None:
+    """envs/collect.py: ``demos`` scripted demos of ``task`` with this execution noise into the file ``out``."""
+    subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task, "--num-demos", str(demos),
+                    "--workers", str(workers), "--noise-pos", str(noise_pos), "--noise-rot-deg", str(noise_rot_deg),
+                    "--out", str(out)], check=True)
+
+
 def loss_curve(log: Path, png: Path) -> None:
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
     fig, ax = plt.subplots(figsize=(5, 3))
@@ -83,9 +90,7 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
     data = demo_file_path(out, task, demos, noise_pos, noise_rot_deg)
     t0 = time.monotonic()
     if not data.is_file():
-        subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", task, "--num-demos", str(demos),
-                        "--workers", str(workers), "--noise-pos", str(noise_pos), "--noise-rot-deg", str(noise_rot_deg),
-                        "--out", str(data)], check=True)
+        collect_demos(task, demos, data, workers, noise_pos, noise_rot_deg)
     timings["collect_s"] = round(time.monotonic() - t0, 1)
 
     t0 = time.monotonic()

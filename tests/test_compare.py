@@ -86,7 +86,7 @@ def test_demo_files_are_found_by_their_execution_noise(tmp_path):
 
 
 def test_a_shard_does_not_collect(tmp_path, monkeypatch):
-    monkeypatch.setattr(compare.subprocess, "run", lambda *a, **k: pytest.fail("a shard collected"))
+    monkeypatch.setattr(compare, "collect_demos", lambda *a, **k: pytest.fail("a shard collected"))
     with pytest.raises(UserError, match="--collect-only"):
         compare.run_compare(spec(tmp_path / "cmp", shard=(1, 4)))
 
@@ -121,7 +121,7 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
 
     monkeypatch.setattr(compare, "Trainer", refuse)
     monkeypatch.setattr(compare, "evaluate", refuse)
-    monkeypatch.setattr(compare.subprocess, "run", refuse)
+    monkeypatch.setattr(compare, "collect_demos", refuse)
     again = compare.run_compare(spec(out))
     assert [{k: v for k, v in r.items()} for r in again["rows"]] == results["rows"]
     # more episodes make the evaluations stale (and only those): the step is unchanged, nothing retrains
@@ -196,7 +196,7 @@ def test_mimicgen_file_trains_without_collecting_and_reports_eval_skipped(tmp_pa
     with h5py.File(data, "a") as f:
         f["data"].attrs["env_args"] = json.dumps({"env_name": "Stack_D1"})
     monkeypatch.setattr(compare, "robosuite_importable", lambda: False)
-    monkeypatch.setattr(compare.subprocess, "run", lambda *a, **k: pytest.fail("collected for a MimicGen task"))
+    monkeypatch.setattr(compare, "collect_demos", lambda *a, **k: pytest.fail("collected for a MimicGen task"))
     out = tmp_path / "cmp"
     results = compare.run_compare(spec(out, tasks=compare.parse_tasks(f"mimicgen:{data}"), methods=["e3flow"]))
     rows = {r["tilt_deg"]: r for r in results["rows"]}
