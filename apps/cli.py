@@ -22,7 +22,7 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, collection_seeds, run_job
+from apps.job import DEMO_NOISE, JOB_LR, JOB_OBS_STEPS, collection_seeds, run_job
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
 from e3flow.dataset import DemoDataset, read_hdf5
@@ -167,13 +167,14 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     # StoringToys: one pick and place into a wide bowl, the shortest demos (50 DART demos in 7.6 min), the task on
     # which a trained policy first succeeded (README, "Learning"); 45 min of training, 20 evaluation episodes in
     # 2 processes (1.8 min): 55 min on a 2-core machine (2026-12-21)
-    p.add_argument("--task", default="storing_toys")
+    p.add_argument("--task", default="storing_toys", choices=sorted(DEMO_NOISE))
     p.add_argument("--demos", type=int, default=50)
-    p.add_argument("--noise-pos", type=float, default=JOB_NOISE_POS,
-                   help="the demos' execution noise (DART), m (default: %(default)s; 0 with --noise-rot-deg 0: "
-                        "none, as BottlePlace and Assembly need: their experts fail most episodes with it)")
-    p.add_argument("--noise-rot-deg", type=float, default=JOB_NOISE_ROT_DEG,
-                   help="the demos' rotation execution noise, deg (default: %(default)s)")
+    p.add_argument("--noise-pos", type=float, default=None,
+                   help="the demos' execution noise (DART), m (default: the task's, apps.job.DEMO_NOISE: 0.006 for "
+                        "storing_toys and stack_blocks, 0 for bottle_place and assembly, whose experts fail most "
+                        "episodes with it)")
+    p.add_argument("--noise-rot-deg", type=float, default=None,
+                   help="the demos' rotation execution noise, deg (default: the task's: 3 or 0)")
     p.add_argument("--train-minutes", type=float, default=45.0)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)

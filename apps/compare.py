@@ -6,10 +6,10 @@ one results table (``table.md`` + ``results.json``).
 
 Layout under OUT:
 
-- ``data/<task>_<N>demos_dart.hdf5``: N scripted demos per twin task with the job's execution noise (envs/collect.py,
-  apps/job.py), N chosen so that the file's training split (collect keeps ~10% as held-out ``mask/valid``) holds
-  max(--demos) demos; a complete file is reused,
-  and a cell that has started keeps the file it started on (its train_config.json);
+- ``data/<task>_<N>demos[_dart].hdf5``: N scripted demos per twin task, with the task's execution noise (``_dart``;
+  apps.job.DEMO_NOISE, envs/collect.py) or none, N chosen so that the file's training split (collect keeps ~10% as
+  held-out ``mask/valid``) holds max(--demos) demos; a complete file is reused, and a cell that has started keeps
+  the file it started on (its train_config.json);
 - ``runs/<task>/<method>/<demos>demos_seed<seed>/``: the trainer's run folder (resumes from checkpoints/last),
   ``trained.json`` once its budget is spent (written atomically; the cell is not trained again for the same budget),
   ``eval_tilt<deg>/summary.json`` per tilt (envs/evaluate.py's summary plus the checkpoint step it scored; reused
@@ -40,8 +40,8 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import (JOB_LR, JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, collect_demos,
-                      collection_seeds, demo_file_path, noise_suffix)
+from apps.job import (JOB_LR, JOB_OBS_STEPS, collect_demos, collection_seeds, demo_file_path, demo_noise,
+                      noise_suffix)
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
@@ -196,8 +196,8 @@ class Spec(NamedTuple):
     max_eval_steps: int | None = None
     record: int = 0
     shard: tuple[int, int] = (0, 1)
-    noise_pos: float = JOB_NOISE_POS  # the demos' execution noise (envs/collect.py --noise-pos, --noise-rot-deg)
-    noise_rot_deg: float = JOB_NOISE_ROT_DEG
+    noise_pos: float | None = None  # the demos' execution noise (envs/collect.py --noise-pos, --noise-rot-deg);
+    noise_rot_deg: float | None = None  # None: each task's (apps.job.DEMO_NOISE)
 
     @property
     def budget(self) -> str:
@@ -217,7 +217,7 @@ def spec_from_args(args: argparse.Namespace) -> Spec:
         if value is not None and value < low:
             raise UserError(f"{option} {value}: must be at least {low}")
     for option, value in (("--noise-pos", args.noise_pos), ("--noise-rot-deg", args.noise_rot_deg)):
-        if not (math.isfinite(value) and value >= 0):
+        if value is not None and not (math.isfinite(value) and value >= 0):
             raise UserError(f"{option} {value}: must be >= 0 (0 and 0: demos without execution noise)")
     if not (math.isfinite(args.lr) and args.lr > 0):
         raise UserError(f"--lr {args.lr}: must be > 0")
@@ -263,7 +263,7 @@ def has_head_image(data: Path) -> bool:
 def twin_files(spec: Spec, task: Task) -> dict[int, Path]:
     """Complete demo files of a twin task under OUT/data with the spec's execution noise (collect writes
     atomically; apps.job.demo_file_path names them): demos in the file -> path."""
-    suffix = noise_suffix(spec.noise_pos, spec.noise_rot_deg)
+    suffix = noise_suffix(*demo_noise(task.name, spec.noise_pos, spec.noise_rot_deg))
     found = {}
     for path in sorted((spec.out / "data").glob(f"{task.name}_*demos{suffix}.hdf5")):
         m = re.fullmatch(rf"{re.escape(task.name)}_(\d+)demos{suffix}\.hdf5", path.name)
@@ -282,14 +282,15 @@ def prepare_data(spec: Spec, task: Task) -> Path:
         if len(train_split(path)) >= need:
             return path
     n = demos_to_collect(need)
-    data = demo_file_path(spec.out / "data", task.name, n, spec.noise_pos, spec.noise_rot_deg)
+    noise = demo_noise(task.name, spec.noise_pos, spec.noise_rot_deg)
+    data = demo_file_path(spec.out / "data", task.name, n, *noise)
     if spec.shard[1] > 1:  # the shards of a job array would race for the same file
         raise UserError(f"--shard {spec.shard[0]}/{spec.shard[1]}: no {task.name} demo file with {need} training demos "
                         f"under {spec.out / 'data'}; collect it first (the same command with --collect-only)")
     data.parent.mkdir(parents=True, exist_ok=True)
     print(f"compare: collecting {n} {task.name} demos ({need} for training, {valid_count(n)} held out) -> {data}",
           flush=True)
-    collect_demos(task.name, n, data, spec.workers, spec.noise_pos, spec.noise_rot_deg)
+    collect_demos(task.name, n, data, spec.workers, *noise)
     return data
 
 
@@ -749,12 +750,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="results/compare")
     p.add_argument("--workers", type=int, default=2, help="processes collecting demos and running episodes")
     p.add_argument("--preset", default="cpu", help="network preset: cpu or paper (default: %(default)s)")
-    p.add_argument("--noise-pos", type=float, default=JOB_NOISE_POS,
-                   help="the demos' execution noise (DART), m (default: the job's, %(default)s; 0 and "
-                        "--noise-rot-deg 0: none - BottlePlace's and Assembly's experts fail most episodes with the "
-                        "job's noise)")
-    p.add_argument("--noise-rot-deg", type=float, default=JOB_NOISE_ROT_DEG,
-                   help="the demos' rotation execution noise, deg (default: %(default)s)")
+    p.add_argument("--noise-pos", type=float, default=None,
+                   help="the demos' execution noise (DART), m, for every task (default: each task's, "
+                        "apps.job.DEMO_NOISE: 0.006 for storing_toys and stack_blocks, 0 for bottle_place and "
+                        "assembly, whose experts fail most episodes with it)")
+    p.add_argument("--noise-rot-deg", type=float, default=None,
+                   help="the demos' rotation execution noise, deg (default: each task's: 3 or 0)")
     p.add_argument("--lr", type=float, default=JOB_LR, help="peak learning rate (default: %(default)s)")
     p.add_argument("--device", default="auto", help="training and evaluation device (auto: CUDA when present)")
     p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")

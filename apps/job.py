@@ -1,6 +1,6 @@
 """The default end-to-end job: collect demos on a twin task -> train -> evaluate -> a short markdown report.
 
-    e3flow job [--task storing_toys] [--demos 50] [--noise-pos 0.006 --noise-rot-deg 3] [--train-minutes 45]
+    e3flow job [--task storing_toys] [--demos 50] [--noise-pos M --noise-rot-deg DEG] [--train-minutes 45]
                [--episodes 20] [--out runs/default_job]
 
 Every stage resumes: the demo file is reused when complete, training continues from its last checkpoint.
@@ -34,10 +34,12 @@ JOB_LR = 3e-3
 #: observation steps the job's policy reads (TrainConfig.n_obs_steps): one beat two on StoringToys and StackBlocks
 #: (docs/results.md, 2026-12-18)
 JOB_OBS_STEPS = 1
-#: the demos' execution noise (DART, envs/collect.py --noise-pos/--noise-rot-deg): the policy sees the states its
-#: own errors lead to and the expert's way back (StoringToys 9/50 -> 12/50 at equal steps, 44 vs 29 of 50 grasped)
-JOB_NOISE_POS = 0.006
-JOB_NOISE_ROT_DEG = 3.0
+#: each twin task's demo execution noise (DART; envs/collect.py --noise-pos m, --noise-rot-deg deg): the policy sees
+#: the states its own errors lead to and the expert's way back (StoringToys 9/50 -> 12/50 at equal steps, 44 vs 29
+#: of 50 grasped); none for BottlePlace and Assembly, whose experts fail most episodes with it (4 of 9 and 4 of 41
+#: attempts succeeded, docs/compare.md)
+DEMO_NOISE: dict[str, tuple[float, float]] = {"storing_toys": (0.006, 3.0), "stack_blocks": (0.006, 3.0),
+                                              "bottle_place": (0.0, 0.0), "assembly": (0.0, 0.0)}
 #: epochs between the twin validations that select checkpoints/best (when valid_episodes > 0)
 VALID_EVERY = 2
 
@@ -46,6 +48,12 @@ def collection_seeds(data: Path, names: list[str] | None = None) -> list[int]:
     """The episode seeds of a demonstration file's demos ``names`` (default: all; their data/demo_i ``seed``)."""
     with h5py.File(data, "r") as f:
         return [int(f["data"][name].attrs["seed"]) for name in (names or list(f["data"]))]
+
+
+def demo_noise(task: str, noise_pos: float | None = None, noise_rot_deg: float | None = None) -> tuple[float, float]:
+    """The execution noise (m, deg) of a twin task's demos: each value given, else the task's (:data:`DEMO_NOISE`)."""
+    pos, rot = DEMO_NOISE[task]
+    return (pos if noise_pos is None else noise_pos), (rot if noise_rot_deg is None else noise_rot_deg)
 
 
 def demo_file_path(out: Path, task: str, demos: int, noise_pos: float, noise_rot_deg: float) -> Path:
@@ -82,10 +90,12 @@ def loss_curve(log: Path, png: Path) -> None:
 def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Path, workers: int = 2,
             preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None,
             valid_episodes: int = 0, lr: float = JOB_LR, n_obs_steps: int = JOB_OBS_STEPS,
-            noise_pos: float = JOB_NOISE_POS, noise_rot_deg: float = JOB_NOISE_ROT_DEG) -> dict:
+            noise_pos: float | None = None, noise_rot_deg: float | None = None) -> dict:
     """``valid_episodes`` > 0: every VALID_EVERY epochs and at the end of training, that many twin episodes from
-    VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last."""
+    VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last.
+    ``noise_pos``/``noise_rot_deg``: the demos' execution noise, each None = the task's (:func:`demo_noise`)."""
     out.mkdir(parents=True, exist_ok=True)
+    noise_pos, noise_rot_deg = demo_noise(task, noise_pos, noise_rot_deg)
     timings = {}
     data = demo_file_path(out, task, demos, noise_pos, noise_rot_deg)
     t0 = time.monotonic()

@@ -12,8 +12,9 @@ import pytest
 
 from apps import compare
 from apps.cli import build_parser
-from apps.job import JOB_NOISE_POS, JOB_NOISE_ROT_DEG, JOB_OBS_STEPS, demo_file_path
+from apps.job import DEMO_NOISE, JOB_OBS_STEPS, demo_file_path
 from e3flow.errors import UserError
+from envs import TASK_ENVS
 from envs.seeds import EVAL_SEED
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,9 +31,10 @@ def spec(out: Path, **kw) -> compare.Spec:
 def storing_toys_file(tmp_path_factory) -> Path:
     """Two scripted StoringToys demos (one for training, one held out): the file compare collects for --demos 1."""
     folder = tmp_path_factory.mktemp("compare_data")
-    path = demo_file_path(folder, "storing_toys", 2, JOB_NOISE_POS, JOB_NOISE_ROT_DEG)
+    noise_pos, noise_rot_deg = DEMO_NOISE["storing_toys"]
+    path = demo_file_path(folder, "storing_toys", 2, noise_pos, noise_rot_deg)
     subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", "storing_toys", "--num-demos", "2",
-                    "--workers", "1", "--noise-pos", str(JOB_NOISE_POS), "--noise-rot-deg", str(JOB_NOISE_ROT_DEG),
+                    "--workers", "1", "--noise-pos", str(noise_pos), "--noise-rot-deg", str(noise_rot_deg),
                     "--out", str(path)], check=True, cwd=ROOT, capture_output=True, timeout=300)
     return path
 
@@ -76,13 +78,18 @@ def test_bad_input_is_one_clear_error(argv, message, tmp_path):
 
 
 def test_demo_files_are_found_by_their_execution_noise(tmp_path):
-    """A file collected without noise is not reused for cells with it, nor the reverse."""
+    """A file collected without noise is not reused for cells with it, nor the reverse; by default each task's
+    demos have its own noise (BottlePlace's none: its expert fails most episodes with the others')."""
+    assert set(DEMO_NOISE) == set(TASK_ENVS)
     (tmp_path / "data").mkdir()
-    for n, noise in ((56, JOB_NOISE_POS), (12, 0.0)):
-        demo_file_path(tmp_path / "data", "storing_toys", n, noise, noise).write_bytes(b"")
-    task = compare.parse_tasks("storing_toys")[0]
-    assert list(compare.twin_files(spec(tmp_path), task)) == [56]
-    assert list(compare.twin_files(spec(tmp_path, noise_pos=0.0, noise_rot_deg=0.0), task)) == [12]
+    for task, n, noise in (("storing_toys", 56, 0.006), ("storing_toys", 12, 0.0), ("bottle_place", 20, 0.006),
+                           ("bottle_place", 8, 0.0)):
+        demo_file_path(tmp_path / "data", task, n, noise, noise).write_bytes(b"")
+    storing_toys, bottle_place = compare.parse_tasks("storing_toys,bottle_place")
+    assert list(compare.twin_files(spec(tmp_path), storing_toys)) == [56]
+    assert list(compare.twin_files(spec(tmp_path), bottle_place)) == [8]
+    assert list(compare.twin_files(spec(tmp_path, noise_pos=0.0, noise_rot_deg=0.0), storing_toys)) == [12]
+    assert list(compare.twin_files(spec(tmp_path, noise_pos=0.006), bottle_place)) == [20]
 
 
 def test_a_shard_does_not_collect(tmp_path, monkeypatch):

@@ -25,13 +25,13 @@ def test_job_validation_selects_best_on_disjoint_seeds(tmp_path):
     import h5py
     import pytest
 
-    from apps.job import JOB_NOISE_POS, JOB_NOISE_ROT_DEG, demo_file_path, run_job
+    from apps.job import DEMO_NOISE, demo_file_path, run_job
     from envs.seeds import VALID_SEED
     from test_train import make_file
 
     out = tmp_path / "job"
     out.mkdir()
-    data = make_file(demo_file_path(out, "stack_blocks", 3, JOB_NOISE_POS, JOB_NOISE_ROT_DEG))  # reused when complete
+    data = make_file(demo_file_path(out, "stack_blocks", 3, *DEMO_NOISE["stack_blocks"]))  # reused when complete
     result = run_job("stack_blocks", 3, 5.0, 1, out, workers=1, max_eval_steps=4, train_steps=2, valid_episodes=1)
     lines = [json.loads(line) for line in (out / "run" / "log.jsonl").read_text().splitlines()]
     assert "eval_success" in lines[-1] and "valid_pos_mm" in lines[-1]  # validated at the end of training
