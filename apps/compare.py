@@ -565,6 +565,7 @@ def rows_from(records: list[dict], tasks: dict[str, Task]) -> list[dict]:
                        train_minutes=float(np.mean([t["train_seconds"] for t in trained])) / 60 if trained else None,
                        train_steps=float(np.mean([t["step"] for t in trained])) if trained else None,
                        train_demos=sorted({t["train_demos"] for t in trained}),
+                       data_files=sorted({Path(t["data"]).name for t in trained if t.get("data")}),
                        budget={"max_minutes": trained[0]["max_minutes"], "max_steps": trained[0]["max_steps"]}
                        if trained else None)
         statuses = sorted({r["status"] for r in recs})
@@ -613,6 +614,8 @@ def render_table(spec: Spec, rows: list[dict]) -> str:
         f"- recipe: {spec.preset} preset, batch 16, peak lr {spec.lr:g}, warm-up 50 steps then cosine over the budget "
         f"(the default job's); demos = training demos (a seeded subset per training seed; the file's held-out demos "
         f"are not trained on)",
+        "- demo files: " + (", ".join(f"`{name}`" for name in sorted({f for r in rows for f in r.get("data_files") or []}))
+                            or "-") + " (`_dart`: collected with the task's execution noise, apps.job.DEMO_NOISE)",
         f"- evaluation: {spec.episodes} episodes per cell and tilt from seed {EVAL_SEED} (the same seeds for every "
         f"method; disjoint from the demo files' collection seeds, checked)"
         + (f", cut at {spec.max_eval_steps} steps" if spec.max_eval_steps else "")

@@ -120,6 +120,7 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
     assert "2 optimizer steps" in table and "NOT equal compute" in table and "context, not a target" in table
     assert "| storing_toys | e3flow | 1 | 10 | 0/1 |" in table or "| storing_toys | e3flow | 1 | 10 | 1/1 |" in table
     assert "## Tilted table" in table and "## Data efficiency" not in table and "real arm 70" in table
+    assert f"- demo files: `{storing_toys_file.name}`" in table and storing_toys_file.name.endswith("_dart.hdf5")
     assert json.loads((out / "results.json").read_text())["rows"] == results["rows"]
 
     # a second invocation trains nothing and evaluates nothing, and writes the same rows
