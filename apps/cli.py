@@ -22,7 +22,7 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import DEMO_NOISE, JOB_LR, JOB_OBS_STEPS, collection_seeds, run_job
+from apps.job import DEMO_NOISE, JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collection_seeds, run_job
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
 from e3flow.dataset import DemoDataset, read_hdf5
@@ -169,12 +169,7 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     # 2 processes (1.8 min): 55 min on a 2-core machine (2026-12-21)
     p.add_argument("--task", default="storing_toys", choices=sorted(DEMO_NOISE))
     p.add_argument("--demos", type=int, default=50)
-    p.add_argument("--noise-pos", type=float, default=None,
-                   help="the demos' execution noise (DART), m (default: the task's, apps.job.DEMO_NOISE: 0.006 for "
-                        "storing_toys and stack_blocks, 0 for bottle_place and assembly, whose experts fail most "
-                        "episodes with it)")
-    p.add_argument("--noise-rot-deg", type=float, default=None,
-                   help="the demos' rotation execution noise, deg (default: the task's: 3 or 0)")
+    add_noise_arguments(p)
     p.add_argument("--train-minutes", type=float, default=45.0)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)

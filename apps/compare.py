@@ -40,8 +40,8 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import (JOB_LR, JOB_OBS_STEPS, collect_demos, collection_seeds, demo_file_path, demo_noise,
-                      noise_suffix)
+from apps.job import (JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collect_demos, collection_seeds, demo_file_path,
+                      demo_noise, noise_suffix)
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
@@ -753,12 +753,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="results/compare")
     p.add_argument("--workers", type=int, default=2, help="processes collecting demos and running episodes")
     p.add_argument("--preset", default="cpu", help="network preset: cpu or paper (default: %(default)s)")
-    p.add_argument("--noise-pos", type=float, default=None,
-                   help="the demos' execution noise (DART), m, for every task (default: each task's, "
-                        "apps.job.DEMO_NOISE: 0.006 for storing_toys and stack_blocks, 0 for bottle_place and "
-                        "assembly, whose experts fail most episodes with it)")
-    p.add_argument("--noise-rot-deg", type=float, default=None,
-                   help="the demos' rotation execution noise, deg (default: each task's: 3 or 0)")
+    add_noise_arguments(p)
     p.add_argument("--lr", type=float, default=JOB_LR, help="peak learning rate (default: %(default)s)")
     p.add_argument("--device", default="auto", help="training and evaluation device (auto: CUDA when present)")
     p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")

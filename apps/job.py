@@ -9,6 +9,7 @@ The report states the success rate it measured, whatever it is.
 
 from __future__ import annotations
 
+import argparse
 import functools
 import json
 import subprocess
@@ -54,6 +55,16 @@ def demo_noise(task: str, noise_pos: float | None = None, noise_rot_deg: float |
     """The execution noise (m, deg) of a twin task's demos: each value given, else the task's (:data:`DEMO_NOISE`)."""
     pos, rot = DEMO_NOISE[task]
     return (pos if noise_pos is None else noise_pos), (rot if noise_rot_deg is None else noise_rot_deg)
+
+
+def add_noise_arguments(p: argparse.ArgumentParser) -> None:
+    """``--noise-pos`` / ``--noise-rot-deg``: the demos' execution noise, each None = the task's (:func:`demo_noise`)."""
+    tasks = ", ".join(f"{task} {pos:g} m / {rot:g} deg" for task, (pos, rot) in DEMO_NOISE.items())
+    p.add_argument("--noise-pos", type=float, default=None,
+                   help=f"the demos' execution noise (DART), m, for every task (default: the task's, {tasks}: "
+                        "BottlePlace's and Assembly's experts fail most episodes with it)")
+    p.add_argument("--noise-rot-deg", type=float, default=None,
+                   help="the demos' rotation execution noise, deg (default: the task's)")
 
 
 def demo_file_path(out: Path, task: str, demos: int, noise_pos: float, noise_rot_deg: float) -> Path:
