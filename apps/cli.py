@@ -164,13 +164,13 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _job_arguments(p: argparse.ArgumentParser) -> None:
-    # StoringToys: one pick and place into a wide bowl, the shortest demos (50 DART demos in 7.6 min), the task on
-    # which a trained policy first succeeded (README, "Learning"); 45 min of training, 20 evaluation episodes in
-    # 2 processes (1.8 min): 55 min on a 2-core machine (2026-12-21)
-    p.add_argument("--task", default="storing_toys", choices=sorted(DEMO_NOISE))
+    # StackBlocks: at equal steps its policy succeeds more often than StoringToys' (the job: 9/20 against 6/20,
+    # README "Learning"), though its DART demos take longer to collect (50 in 11.9 min against 7.6); 42 min of
+    # training, 20 evaluation episodes in 2 processes (1.7 min): 57 min on a 2-core machine (2026-12-21)
+    p.add_argument("--task", default="stack_blocks", choices=sorted(DEMO_NOISE))
     p.add_argument("--demos", type=int, default=50)
     add_noise_arguments(p)
-    p.add_argument("--train-minutes", type=float, default=45.0)
+    p.add_argument("--train-minutes", type=float, default=42.0)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="runs/default_job")
