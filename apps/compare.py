@@ -531,7 +531,7 @@ def cell_records(spec: Spec, cells: list[Cell], data: dict[str, Path]) -> list[d
                 rec.update(status="pending")
             if marker:
                 rec["train"] = {k: marker[k] for k in ("step", "epoch", "train_seconds", "max_minutes", "max_steps",
-                                                       "train_demos")}
+                                                       "train_demos")} | {"data": marker.get("data")}  # older: none
             records.append(rec)
     return records
 
