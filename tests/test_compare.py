@@ -3,8 +3,6 @@ table's numbers from summary.json, and a MimicGen file as a task."""
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
@@ -12,12 +10,10 @@ import pytest
 
 from apps import compare
 from apps.cli import build_parser
-from apps.job import DEMO_NOISE, JOB_OBS_STEPS, demo_file_path
+from apps.job import DEMO_NOISE, JOB_OBS_STEPS, collect_demos, demo_file_path
 from e3flow.errors import UserError
 from envs import TASK_ENVS
 from envs.seeds import EVAL_SEED
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def spec(out: Path, **kw) -> compare.Spec:
@@ -31,11 +27,8 @@ def spec(out: Path, **kw) -> compare.Spec:
 def storing_toys_file(tmp_path_factory) -> Path:
     """Two scripted StoringToys demos (one for training, one held out): the file compare collects for --demos 1."""
     folder = tmp_path_factory.mktemp("compare_data")
-    noise_pos, noise_rot_deg = DEMO_NOISE["storing_toys"]
-    path = demo_file_path(folder, "storing_toys", 2, noise_pos, noise_rot_deg)
-    subprocess.run([sys.executable, str(ROOT / "envs" / "collect.py"), "--task", "storing_toys", "--num-demos", "2",
-                    "--workers", "1", "--noise-pos", str(noise_pos), "--noise-rot-deg", str(noise_rot_deg),
-                    "--out", str(path)], check=True, cwd=ROOT, capture_output=True, timeout=300)
+    path = demo_file_path(folder, "storing_toys", 2, *DEMO_NOISE["storing_toys"])
+    collect_demos("storing_toys", 2, path, 1, *DEMO_NOISE["storing_toys"])  # the job's and compare's own call
     return path
 
 
