@@ -2,4 +2,5 @@ import sys
 
 from apps.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not in the processes distributed.launch spawns
+    sys.exit(main())

@@ -22,7 +22,8 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import DEMO_NOISE, JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collection_seeds, run_job
+from apps.job import (DEMO_NOISE, JOB_CPU_PROCESSES, JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collection_seeds,
+                      run_job)
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
 from e3flow.dataset import DemoDataset, read_hdf5
@@ -172,7 +173,10 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     add_noise_arguments(p)
     p.add_argument("--train-minutes", type=float, default=42.0)
     p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="collection and evaluation processes")
+    p.add_argument("--train-processes", type=int, default=None,
+                   help="training processes, the batch split over them (default: 1 on a GPU machine, else "
+                        f"{JOB_CPU_PROCESSES}: on a small CPU they take more steps than threads)")
     p.add_argument("--out", default="runs/default_job")
     p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")
     p.add_argument("--train-steps", type=int, default=None, help="stop training after this many steps (smoke runs)")
@@ -187,7 +191,8 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
 def _job(args: argparse.Namespace) -> int:
     run_job(args.task, args.demos, args.train_minutes, args.episodes, Path(args.out), args.workers,
             max_eval_steps=args.max_eval_steps, train_steps=args.train_steps, valid_episodes=args.valid_episodes,
-            lr=args.lr, n_obs_steps=args.n_obs_steps, noise_pos=args.noise_pos, noise_rot_deg=args.noise_rot_deg)
+            lr=args.lr, n_obs_steps=args.n_obs_steps, noise_pos=args.noise_pos, noise_rot_deg=args.noise_rot_deg,
+            processes=args.train_processes)
     return 0
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import os
 import subprocess
 import sys
 import time
@@ -22,7 +23,9 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no display; before pyplot is imported
 import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
 
+from e3flow import distributed  # noqa: E402
 from e3flow.train import TrainConfig, Trainer, checkpoint_folder  # noqa: E402
 from envs import TASK_ENVS  # noqa: E402
 from envs.evaluate import evaluate  # noqa: E402
@@ -41,6 +44,9 @@ JOB_OBS_STEPS = 1
 #: attempts succeeded, docs/compare.md)
 DEMO_NOISE: dict[str, tuple[float, float]] = {"storing_toys": (0.006, 3.0), "stack_blocks": (0.006, 3.0),
                                               "bottle_place": (0.0, 0.0), "assembly": (0.0, 0.0)}
+#: training processes on a CPU (distributed.launch; the global batch of 16 split over them): two 1-thread processes
+#: take 1.24x the steps of one 2-thread process on this 2-core machine (docs/training.md); a GPU machine trains in one
+JOB_CPU_PROCESSES = 2
 #: epochs between the twin validations that select checkpoints/best (when valid_episodes > 0)
 VALID_EVERY = 2
 
@@ -85,6 +91,16 @@ def collect_demos(task: str, demos: int, out: Path, workers: int, noise_pos: flo
                     "--out", str(out)], check=True)
 
 
+def default_processes() -> int:
+    """The job's training processes: one on a CUDA machine (its GPU), else JOB_CPU_PROCESSES, at most one a core."""
+    return 1 if torch.cuda.is_available() else max(1, min(JOB_CPU_PROCESSES, os.cpu_count() or 1))
+
+
+def train(cfg: TrainConfig, validate=None) -> dict:
+    """One rank's training (module level: :func:`distributed.launch` sends it to its processes)."""
+    return Trainer(cfg, evaluate=validate).train()
+
+
 def loss_curve(log: Path, png: Path) -> None:
     rows = [json.loads(line) for line in log.read_text().splitlines() if line.strip()]
     fig, ax = plt.subplots(figsize=(5, 3))
@@ -101,8 +117,10 @@ def loss_curve(log: Path, png: Path) -> None:
 def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Path, workers: int = 2,
             preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None,
             valid_episodes: int = 0, lr: float = JOB_LR, n_obs_steps: int = JOB_OBS_STEPS,
-            noise_pos: float | None = None, noise_rot_deg: float | None = None) -> dict:
-    """``valid_episodes`` > 0: every VALID_EVERY epochs and at the end of training, that many twin episodes from
+            noise_pos: float | None = None, noise_rot_deg: float | None = None,
+            processes: int | None = None) -> dict:
+    """``processes``: training processes (:func:`distributed.launch`; None: :func:`default_processes`).
+    ``valid_episodes`` > 0: every VALID_EVERY epochs and at the end of training, that many twin episodes from
     VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last.
     ``noise_pos``/``noise_rot_deg``: the demos' execution noise, each None = the task's (:func:`demo_noise`)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -127,7 +145,8 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
                       n_obs_steps=n_obs_steps, warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes,
                       max_steps=train_steps,
                       eval_every=VALID_EVERY if valid_episodes else 0, eval_episodes=max(1, valid_episodes))
-    trained = Trainer(cfg, evaluate=validate).train()
+    processes = default_processes() if processes is None else processes
+    trained = distributed.launch(train, processes, cfg, validate)
     timings["train_s"] = round(time.monotonic() - t0, 1)
 
     t0 = time.monotonic()
@@ -144,7 +163,7 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
         f"# E3Flow default job: {TASK_ENVS[task]}\n\n"
         f"- demonstrations: {demos} scripted{noise}, `{data.name}`\n"
         f"- training: {preset} preset, {trained['step']} optimizer steps ({trained['epoch']} epochs) in "
-        f"{timings['train_s']:.0f} s\n"
+        f"{timings['train_s']:.0f} s, {processes} process{'es' if processes > 1 else ''}\n"
         f"- evaluation: {episodes} episodes from fixed seeds; **success rate {summary['success_rate']:.0%}**, "
         f"mean episode length {summary['mean_episode_length']:.0f} steps, median latency "
         f"{summary['latency_ms_per_chunk'] or 0:.0f} ms per chunk; 95% interval "

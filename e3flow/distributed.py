@@ -1,6 +1,7 @@
 """torchrun's processes: the same trainer in every rank, talking over one process group.
 
     torchrun --nproc-per-node 4 -m apps train ...      # RANK, WORLD_SIZE, LOCAL_RANK in the environment
+    launch(train_fn, 2, cfg)                           # the same from Python, on one machine's CPU cores
 
 Without those variables (a plain ``e3flow train``) this is one process of world size 1 and every call is a no-op.
 """
@@ -8,10 +9,13 @@ Without those variables (a plain ``e3flow train``) this is one process of world 
 from __future__ import annotations
 
 import os
+import socket
 from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
+import torch.multiprocessing as mp
+from torch.multiprocessing.spawn import ProcessException
 
 
 @dataclass(frozen=True)
@@ -67,3 +71,45 @@ def any_rank(flag: bool, device: torch.device) -> bool:
     x = torch.tensor([float(flag)], device=device)
     dist.all_reduce(x, op=dist.ReduceOp.MAX)
     return bool(x)
+
+
+def launch(fn, processes: int, *args):
+    """``fn(*args)`` in ``processes`` local processes joined as torchrun joins them (gloo over 127.0.0.1), the
+    machine's cores shared out as threads; returns rank 0's result. One process: fn runs here.
+
+    On a small CPU, data parallelism beats threads: a cpu-preset step of batch 16 is overhead-bound, and two
+    1-thread processes of 8 samples each took 583 steps in 3 minutes where one 2-thread process took 472 (2-core
+    machine, 2026-12-21, docs/training.md). A rank's exception is raised here as itself (a UserError stays one line).
+    """
+    if processes == 1:
+        return fn(*args)
+    with socket.socket() as s:  # a free port for the rendezvous
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ctx = mp.get_context("spawn")
+    results = ctx.SimpleQueue()
+    threads = max(1, (os.cpu_count() or 1) // processes)
+    try:
+        mp.start_processes(_rank_main, (processes, port, threads, results, fn, args), nprocs=processes,
+                           start_method="spawn")
+    except ProcessException:
+        while not results.empty():
+            status, value = results.get()
+            if status == "error":
+                raise value from None
+        raise
+    return results.get()[1]
+
+
+def _rank_main(rank: int, world: int, port: int, threads: int, results, fn, args) -> None:
+    """One process of :func:`launch`: torchrun's environment, its threads, then fn; rank 0 reports fn's result."""
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(threads)
+    try:
+        value = fn(*args)
+    except BaseException as e:
+        results.put(("error", e))
+        raise
+    if rank == 0:
+        results.put(("ok", value))

@@ -1,5 +1,5 @@
 """torchrun with 2 CPU processes (gloo) takes the steps of one process with the same global batch, resumes, and
-writes one run folder (rank 0's)."""
+writes one run folder (rank 0's); distributed.launch starts such processes from Python."""
 
 import json
 import os
@@ -12,6 +12,7 @@ import torch
 from safetensors.torch import load_file
 from test_train import ROOT, make_file, step_losses
 
+from e3flow import distributed
 from e3flow.errors import UserError
 from e3flow.train import TrainConfig, Trainer
 
@@ -58,3 +59,28 @@ def test_the_global_batch_must_split_evenly_over_the_processes(tmp_path, monkeyp
     monkeypatch.setenv("WORLD_SIZE", "3")
     with pytest.raises(UserError, match="batch_size 8 is the global batch: it must be divisible by the 3 processes"):
         Trainer(TrainConfig(**CFG, data=str(make_file(tmp_path / "d.hdf5")), out=str(tmp_path / "run")))
+
+
+def _sum_of_ranks() -> tuple[int, int, int, int]:
+    """(world, rank, threads, sum of rank + 1 over the group) in one of launch's processes."""
+    ranks = distributed.ranks_from_env()
+    distributed.start(ranks, torch.device("cpu"))
+    x = torch.tensor([ranks.rank + 1.0])
+    torch.distributed.all_reduce(x)
+    distributed.stop()
+    return ranks.world, ranks.rank, torch.get_num_threads(), int(x)
+
+
+def _refuse_on_rank_1() -> None:
+    if distributed.ranks_from_env().rank == 1:
+        raise UserError("rank 1 refuses")
+    torch.distributed.init_process_group("gloo")  # waits for rank 1, which never comes: launch must stop it
+    torch.distributed.barrier()
+
+
+def test_launch_joins_local_processes_and_raises_a_ranks_error():
+    world, rank, threads, total = distributed.launch(_sum_of_ranks, 2)
+    assert (world, rank, total) == (2, 0, 1 + 2)  # rank 0's result, after an all-reduce over both
+    assert threads == max(1, (os.cpu_count() or 1) // 2)  # the cores shared out
+    with pytest.raises(UserError, match="rank 1 refuses"):  # as itself, not as a child-process failure
+        distributed.launch(_refuse_on_rank_1, 2)

@@ -16,6 +16,7 @@ def test_default_job_writes_an_honest_report(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     report = (out / "report.md").read_text()
     assert "success rate" in report and "2 optimizer steps" in report
+    assert "2 processes" in report  # the job trains in distributed.launch's processes on a CPU
     assert "# E3Flow default job: StackBlocks-v1" in report and "stack_blocks_1demos_dart.hdf5" in report  # defaults
     assert (out / "loss.png").stat().st_size > 0 and (out / "eval" / "episode_000.mp4").stat().st_size > 0
 
