@@ -103,8 +103,8 @@ def launch(fn, processes: int, *args):
 
 def _rank_main(rank: int, world: int, port: int, threads: int, results, fn, args) -> None:
     """One process of :func:`launch`: torchrun's environment, its threads, then fn; rank 0 reports fn's result."""
-    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1",
-                      MASTER_PORT=str(port))
+    os.environ.update(RANK=str(rank), LOCAL_RANK=str(rank), WORLD_SIZE=str(world), LOCAL_WORLD_SIZE=str(world),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(threads)
     try:
         value = fn(*args)
