@@ -2,11 +2,14 @@
 with another checkout of this project (e.g. a git worktree of an older commit) on the same batch and weights.
 
     .venv/bin/python benchmarks/training.py [--steps 3] [--presets cpu paper] [--baseline /tmp/oldmain]
+    .venv/bin/python benchmarks/training.py --processes 2     # also: the batch split over 2 processes (DDP, gloo)
 
 This checkout runs with the first encoder level's graph precomputed, as DemoDataset supplies it ("point_graph");
 the baseline runs its own code in a subprocess (PYTHONPATH=BASELINE) on the same batch and weights, and the
 loss and every gradient of one step are compared (same noise; wrist images at the 76-px training crop). The two
-run one after the other: run it on an otherwise idle machine.
+run one after the other: run it on an otherwise idle machine. ``--processes N`` adds, per preset, the same global
+batch split over N local processes of cores/N threads each under DistributedDataParallel (distributed.launch, as
+``e3flow job`` trains), beside one process with all the threads.
 """
 
 from __future__ import annotations
@@ -79,6 +82,32 @@ def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: st
     return {"preset": preset, "batch": B, "s_per_step": dt, "samples_per_s": B / dt, "graph": with_graph}
 
 
+def measure_rank(preset: str, B: int, steps: int) -> dict:
+    """measure() in one of distributed.launch's processes: its share of the global batch B, DDP's averaged
+    gradients; the step time is rank 0's."""
+    from e3flow import distributed
+
+    ranks = distributed.ranks_from_env()
+    distributed.start(ranks, torch.device("cpu"))
+    policy = make_policy(preset)
+    data = batch(B)
+    if _supports_graph(policy):
+        data["point_graph"] = _graph(policy, data)
+    data = {k: v[ranks.rank::ranks.world] for k, v in data.items()}
+    model = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    for i in range(steps + 1):
+        if i == 1:
+            t0 = time.perf_counter()
+        loss, _ = model(data)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    dt = (time.perf_counter() - t0) / steps
+    distributed.stop()
+    return {"s_per_step": dt, "samples_per_s": B / dt, "threads": torch.get_num_threads()}
+
+
 def _supports_graph(policy) -> bool:
     return hasattr(policy.network.points, "graph_size")
 
@@ -120,14 +149,24 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--presets", nargs="+", default=list(BATCHES), choices=list(BATCHES))
     p.add_argument("--baseline", type=Path, help="another checkout of this project to compare with")
+    p.add_argument("--processes", type=int, default=1, help="also split each batch over this many processes")
     args = p.parse_args()
     print(f"CPU, {torch.get_num_threads()} threads; forward + backward + AdamW step, mean of {args.steps} steps")
     for preset in args.presets:
+        B = BATCHES[preset]
         if args.baseline:
-            compare(preset, BATCHES[preset], args.steps, args.baseline.resolve())
-        else:
-            r = measure(preset, BATCHES[preset], args.steps, None, None)
-            print(f"{preset:6} batch {r['batch']}: {r['s_per_step']:.3f} s/step, {r['samples_per_s']:.1f} samples/s")
+            compare(preset, B, args.steps, args.baseline.resolve())
+        one = measure(preset, B, args.steps, None, None) if not args.baseline or args.processes > 1 else None
+        if one and args.processes == 1:
+            print(f"{preset:6} batch {B}: {one['s_per_step']:.3f} s/step, {one['samples_per_s']:.1f} samples/s")
+        if args.processes > 1:
+            from e3flow import distributed
+
+            split = distributed.launch(measure_rank, args.processes, preset, B, args.steps)
+            print(f"{preset:6} batch {B}: 1 process x {torch.get_num_threads()} threads {one['s_per_step']:.3f} "
+                  f"s/step = {one['samples_per_s']:.1f} samples/s | {args.processes} processes x {split['threads']} "
+                  f"threads {split['s_per_step']:.3f} s/step = {split['samples_per_s']:.1f} samples/s | "
+                  f"x{one['s_per_step'] / split['s_per_step']:.2f}", flush=True)
 
 
 if __name__ == "__main__":
