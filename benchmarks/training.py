@@ -70,16 +70,21 @@ def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: st
     grads = torch.autograd.grad(loss, [p for p in policy.parameters()], allow_unused=True)
     if grads_out:
         torch.save({"loss": loss.detach(), "grads": [None if g is None else g.detach() for g in grads]}, grads_out)
+    dt = seconds_per_step(policy, policy, data, steps)
+    return {"preset": preset, "batch": B, "s_per_step": dt, "samples_per_s": B / dt, "graph": with_graph}
+
+
+def seconds_per_step(model, policy, data: dict, steps: int) -> float:
+    """Mean wall time of ``steps`` training steps of ``model`` (the policy, or it in DDP) after one warm-up step."""
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     for i in range(steps + 1):
         if i == 1:
             t0 = time.perf_counter()
-        loss, _ = policy(data)
+        loss, _ = model(data)
         opt.zero_grad()
         loss.backward()
         opt.step()
-    dt = (time.perf_counter() - t0) / steps
-    return {"preset": preset, "batch": B, "s_per_step": dt, "samples_per_s": B / dt, "graph": with_graph}
+    return (time.perf_counter() - t0) / steps
 
 
 def measure_rank(preset: str, B: int, steps: int) -> dict:
@@ -95,15 +100,7 @@ def measure_rank(preset: str, B: int, steps: int) -> dict:
         data["point_graph"] = _graph(policy, data)
     data = {k: v[ranks.rank::ranks.world] for k, v in data.items()}
     model = torch.nn.parallel.DistributedDataParallel(policy, find_unused_parameters=True)
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-    for i in range(steps + 1):
-        if i == 1:
-            t0 = time.perf_counter()
-        loss, _ = model(data)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    dt = (time.perf_counter() - t0) / steps
+    dt = seconds_per_step(model, policy, data, steps)
     distributed.stop()
     return {"s_per_step": dt, "samples_per_s": B / dt, "threads": torch.get_num_threads()}
 
