@@ -40,8 +40,9 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import (JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collect_demos, collection_seeds, demo_file_path,
-                      demo_noise, noise_suffix)
+from apps.job import (JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collect_demos, collection_seeds, default_processes,
+                      demo_file_path, demo_noise, noise_suffix)
+from e3flow import distributed
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
@@ -198,10 +199,15 @@ class Spec(NamedTuple):
     shard: tuple[int, int] = (0, 1)
     noise_pos: float | None = None  # the demos' execution noise (envs/collect.py --noise-pos, --noise-rot-deg);
     noise_rot_deg: float | None = None  # None: each task's (apps.job.DEMO_NOISE)
+    processes: int | None = None  # training processes per cell (distributed.launch); None: the job's default
 
     @property
     def budget(self) -> str:
         return "steps" if self.train_steps is not None else "minutes"
+
+    @property
+    def train_processes(self) -> int:
+        return default_processes() if self.processes is None else self.processes
 
 
 def spec_from_args(args: argparse.Namespace) -> Spec:
@@ -213,6 +219,7 @@ def spec_from_args(args: argparse.Namespace) -> Spec:
     if steps is not None and steps < 1:
         raise UserError(f"--train-steps {steps}: must be at least 1")
     for option, value, low in (("--episodes", args.episodes, 1), ("--workers", args.workers, 1),
+                               ("--train-processes", args.train_processes, 1),
                                ("--record", args.record, 0), ("--max-eval-steps", args.max_eval_steps, 1)):
         if value is not None and value < low:
             raise UserError(f"{option} {value}: must be at least {low}")
@@ -231,7 +238,8 @@ def spec_from_args(args: argparse.Namespace) -> Spec:
                 tilts=parse_numbers("--tilt-deg", args.tilt_deg, float), train_minutes=minutes, train_steps=steps,
                 episodes=args.episodes, out=Path(args.out), workers=args.workers, preset=args.preset, lr=args.lr,
                 device=args.device, max_eval_steps=args.max_eval_steps, record=args.record,
-                shard=(int(match[1]), int(match[2])), noise_pos=args.noise_pos, noise_rot_deg=args.noise_rot_deg)
+                shard=(int(match[1]), int(match[2])), noise_pos=args.noise_pos, noise_rot_deg=args.noise_rot_deg,
+                processes=args.train_processes)
 
 
 # ---- data ----------------------------------------------------------------------------------------------------
@@ -349,17 +357,23 @@ def trained_marker(folder: Path, spec: Spec) -> dict | None:
     return None
 
 
-def train_cell(cfg: TrainConfig) -> dict:
-    """Train (or resume) one cell to its budget; the marker's contents."""
-    t0 = time.monotonic()
+def train_rank(cfg: TrainConfig) -> dict:
+    """One rank's training of a cell to its budget (module level: distributed.launch sends it to its processes);
+    the marker's contents."""
     trainer = Trainer(cfg)
     progress = trainer.train()
     return {"step": progress["step"], "epoch": progress["epoch"], "train_seconds": round(trainer.train_seconds, 1),
-            "wall_seconds_this_call": round(time.monotonic() - t0, 1), "max_minutes": cfg.max_minutes,
-            "max_steps": cfg.max_steps, "train_demos": len(trainer.train_set.names), "data": cfg.data,
-            "architecture": cfg.architecture, "method": cfg.method, "fusion": cfg.fusion, "preset": cfg.preset,
-            "lr": cfg.lr, "batch_size": cfg.batch_size,
+            "max_minutes": cfg.max_minutes, "max_steps": cfg.max_steps, "train_demos": len(trainer.train_set.names),
+            "data": cfg.data, "architecture": cfg.architecture, "method": cfg.method, "fusion": cfg.fusion,
+            "preset": cfg.preset, "lr": cfg.lr, "batch_size": cfg.batch_size,
             "finished": datetime.datetime.now().astimezone().isoformat(timespec="seconds")}
+
+
+def train_cell(cfg: TrainConfig, processes: int) -> dict:
+    """Train (or resume) one cell in ``processes`` processes, the batch split over them, as the job trains."""
+    t0 = time.monotonic()
+    marker = distributed.launch(train_rank, processes, cfg)
+    return {**marker, "processes": processes, "wall_seconds_this_call": round(time.monotonic() - t0, 1)}
 
 
 def tilt_dir(folder: Path, tilt: float) -> Path:
@@ -438,7 +452,7 @@ def run_cell(spec: Spec, cell: Cell, data: Path) -> None:
     try:
         if marker is None:
             print(f"compare: training {cell.task.name} {cell.method} {cell.demos} demos seed {cell.seed}", flush=True)
-            marker = train_cell(train_config(spec, cell, data))
+            marker = train_cell(train_config(spec, cell, data), spec.train_processes)
             write_json(folder / "trained.json", marker)
         (folder / "failed.json").unlink(missing_ok=True)
         for tilt in spec.tilts:
@@ -611,8 +625,9 @@ def render_table(spec: Spec, rows: list[dict]) -> str:
         "# E3Flow and baselines on the PIPER twin",
         "",
         f"- budget: {budget} per cell; {BUDGET_NOTE[spec.budget]}",
-        f"- recipe: {spec.preset} preset, batch 16, peak lr {spec.lr:g}, warm-up 50 steps then cosine over the budget "
-        f"(the default job's); demos = training demos (a seeded subset per training seed; the file's held-out demos "
+        f"- recipe: {spec.preset} preset, batch 16 (split over {spec.train_processes} training process"
+        f"{'es' if spec.train_processes > 1 else ''}), peak lr {spec.lr:g}, warm-up 50 steps then cosine over the "
+        f"budget (the default job's); demos = training demos (a seeded subset per training seed; the file's held-out demos "
         f"are not trained on)",
         "- demo files: " + (", ".join(f"`{name}`" for name in sorted({f for r in rows for f in r.get("data_files") or []}))
                             or "-") + " (`_dart`: collected with the task's execution noise, apps.job.DEMO_NOISE)",
@@ -752,6 +767,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell and tilt")
     p.add_argument("--out", default="results/compare")
     p.add_argument("--workers", type=int, default=2, help="processes collecting demos and running episodes")
+    p.add_argument("--train-processes", type=int, default=None,
+                   help="training processes per cell, the batch split over them (default: as the job, 1 on a GPU "
+                        "machine, else 2)")
     p.add_argument("--preset", default="cpu", help="network preset: cpu or paper (default: %(default)s)")
     add_noise_arguments(p)
     p.add_argument("--lr", type=float, default=JOB_LR, help="peak learning rate (default: %(default)s)")

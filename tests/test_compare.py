@@ -19,7 +19,7 @@ from envs.seeds import EVAL_SEED
 def spec(out: Path, **kw) -> compare.Spec:
     base = dict(tasks=compare.parse_tasks("storing_toys"), methods=["e3flow", "dp3", "dp"], demos=[1], seeds=[0],
                 tilts=[0.0, 10.0], train_minutes=None, train_steps=2, episodes=1, out=out, workers=1,
-                max_eval_steps=5)
+                max_eval_steps=5, processes=1)
     return compare.Spec(**{**base, **kw})
 
 
@@ -62,6 +62,7 @@ def test_method_table_maps_to_train_config_values(tmp_path):
     (["--tilt-deg", "0,ten"], "'ten' is not a number"),
     (["--train-steps", "0"], "--train-steps 0"),
     (["--episodes", "0"], "--episodes 0"),
+    (["--train-processes", "0"], "--train-processes 0: must be at least 1"),
     (["--noise-pos", "-0.001"], "--noise-pos -0.001: must be >= 0"),
 ])
 def test_bad_input_is_one_clear_error(argv, message, tmp_path):
@@ -95,13 +96,14 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
     out = tmp_path / "cmp"
     (out / "data").mkdir(parents=True)
     shutil.copy(storing_toys_file, out / "data" / storing_toys_file.name)  # a complete file: reused, not collected
-    results = compare.run_compare(spec(out))
+    results = compare.run_compare(spec(out, processes=2))  # each cell trains as the job does, in 2 DDP processes
     rows = {(r["method"], r["tilt_deg"]): r for r in results["rows"]}
     assert set(rows) == {(m, t) for m in ("e3flow", "dp3", "dp") for t in (0.0, 10.0)}
     for method in ("e3flow", "dp3", "dp"):  # the collected file has the head camera image DP reads
         folder = out / "runs" / "storing_toys" / method / "1demos_seed0"
         trained = json.loads((folder / "trained.json").read_text())
         assert trained["step"] == 2 and trained["train_demos"] == 1 and trained["max_steps"] == 2
+        assert trained["processes"] == 2
         for tilt in (0, 10):
             summary = json.loads((folder / f"eval_tilt{tilt}" / "summary.json").read_text())
             row = rows[(method, float(tilt))]
@@ -110,7 +112,8 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
             assert row["success_ci95"] == summary["success_ci95"]  # the interval is the summary's
             assert row["latency_ms_per_chunk"] == summary["latency_ms_per_chunk"] and row["stages"] == summary["stages"]
     table = (out / "table.md").read_text()
-    assert "2 optimizer steps" in table and "NOT equal compute" in table and "context, not a target" in table
+    assert "2 optimizer steps" in table and "split over 2 training processes" in table
+    assert "NOT equal compute" in table and "context, not a target" in table
     assert "| storing_toys | e3flow | 1 | 10 | 0/1 |" in table or "| storing_toys | e3flow | 1 | 10 | 1/1 |" in table
     assert "## Tilted table" in table and "## Data efficiency" not in table and "real arm 70" in table
     assert f"- demo files: `{storing_toys_file.name}`" in table and storing_toys_file.name.endswith("_dart.hdf5")
@@ -123,7 +126,7 @@ def test_tiny_grid_end_to_end_then_resumes_without_redoing_anything(tmp_path, st
     monkeypatch.setattr(compare, "Trainer", refuse)
     monkeypatch.setattr(compare, "evaluate", refuse)
     monkeypatch.setattr(compare, "collect_demos", refuse)
-    again = compare.run_compare(spec(out))
+    again = compare.run_compare(spec(out, processes=2))
     assert [{k: v for k, v in r.items()} for r in again["rows"]] == results["rows"]
     # more episodes make the evaluations stale (and only those): the step is unchanged, nothing retrains
     calls = []
