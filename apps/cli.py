@@ -22,7 +22,7 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import (DEMO_NOISE, JOB_CPU_PROCESSES, JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collection_seeds,
+from apps.job import (DEMO_NOISE, JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collection_seeds,
                       run_job)
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
@@ -174,9 +174,9 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-minutes", type=float, default=42.0)
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--workers", type=int, default=2, help="collection and evaluation processes")
-    p.add_argument("--train-processes", type=int, default=None,
-                   help="training processes, the batch split over them (default: 1 on a GPU machine, else "
-                        f"{JOB_CPU_PROCESSES}: on a small CPU they take more steps than threads)")
+    p.add_argument("--train-processes", type=int, default=1,
+                   help="training processes, the batch split over them (DDP, gloo on a CPU; default: %(default)s: on "
+                        "a 2-core CPU two took 1.24x and 1.0x the steps of one on two days, docs/training.md)")
     p.add_argument("--out", default="runs/default_job")
     p.add_argument("--max-eval-steps", type=int, default=None, help="cut evaluation episodes (smoke runs)")
     p.add_argument("--train-steps", type=int, default=None, help="stop training after this many steps (smoke runs)")

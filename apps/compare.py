@@ -40,8 +40,8 @@ import h5py
 import numpy as np
 import torch
 
-from apps.job import (JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collect_demos, collection_seeds, default_processes,
-                      demo_file_path, demo_noise, noise_suffix)
+from apps.job import (JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collect_demos, collection_seeds, demo_file_path,
+                      demo_noise, noise_suffix)
 from e3flow import distributed
 from e3flow.errors import UserError
 from e3flow.files import atomic_write
@@ -199,15 +199,11 @@ class Spec(NamedTuple):
     shard: tuple[int, int] = (0, 1)
     noise_pos: float | None = None  # the demos' execution noise (envs/collect.py --noise-pos, --noise-rot-deg);
     noise_rot_deg: float | None = None  # None: each task's (apps.job.DEMO_NOISE)
-    processes: int | None = None  # training processes per cell (distributed.launch); None: the job's default
+    processes: int = 1  # training processes per cell, the batch split over them (distributed.launch)
 
     @property
     def budget(self) -> str:
         return "steps" if self.train_steps is not None else "minutes"
-
-    @property
-    def train_processes(self) -> int:
-        return default_processes() if self.processes is None else self.processes
 
 
 def spec_from_args(args: argparse.Namespace) -> Spec:
@@ -370,7 +366,7 @@ def train_rank(cfg: TrainConfig) -> dict:
 
 
 def train_cell(cfg: TrainConfig, processes: int) -> dict:
-    """Train (or resume) one cell in ``processes`` processes, the batch split over them, as the job trains."""
+    """Train (or resume) one cell in ``processes`` processes, the batch split over them (distributed.launch)."""
     t0 = time.monotonic()
     marker = distributed.launch(train_rank, processes, cfg)
     return {**marker, "processes": processes, "wall_seconds_this_call": round(time.monotonic() - t0, 1)}
@@ -452,7 +448,7 @@ def run_cell(spec: Spec, cell: Cell, data: Path) -> None:
     try:
         if marker is None:
             print(f"compare: training {cell.task.name} {cell.method} {cell.demos} demos seed {cell.seed}", flush=True)
-            marker = train_cell(train_config(spec, cell, data), spec.train_processes)
+            marker = train_cell(train_config(spec, cell, data), spec.processes)
             write_json(folder / "trained.json", marker)
         (folder / "failed.json").unlink(missing_ok=True)
         for tilt in spec.tilts:
@@ -625,8 +621,8 @@ def render_table(spec: Spec, rows: list[dict]) -> str:
         "# E3Flow and baselines on the PIPER twin",
         "",
         f"- budget: {budget} per cell; {BUDGET_NOTE[spec.budget]}",
-        f"- recipe: {spec.preset} preset, batch 16 (split over {spec.train_processes} training process"
-        f"{'es' if spec.train_processes > 1 else ''}), peak lr {spec.lr:g}, warm-up 50 steps then cosine over the "
+        f"- recipe: {spec.preset} preset, batch 16 (split over {spec.processes} training process"
+        f"{'es' if spec.processes > 1 else ''}), peak lr {spec.lr:g}, warm-up 50 steps then cosine over the "
         f"budget (the default job's); demos = training demos (a seeded subset per training seed; the file's held-out demos "
         f"are not trained on)",
         "- demo files: " + (", ".join(f"`{name}`" for name in sorted({f for r in rows for f in r.get("data_files") or []}))
@@ -767,9 +763,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per cell and tilt")
     p.add_argument("--out", default="results/compare")
     p.add_argument("--workers", type=int, default=2, help="processes collecting demos and running episodes")
-    p.add_argument("--train-processes", type=int, default=None,
-                   help="training processes per cell, the batch split over them (default: as the job, 1 on a GPU "
-                        "machine, else 2)")
+    p.add_argument("--train-processes", type=int, default=1,
+                   help="training processes per cell, the batch split over them (as `e3flow job --train-processes`; "
+                        "default: %(default)s)")
     p.add_argument("--preset", default="cpu", help="network preset: cpu or paper (default: %(default)s)")
     add_noise_arguments(p)
     p.add_argument("--lr", type=float, default=JOB_LR, help="peak learning rate (default: %(default)s)")

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import functools
 import json
-import os
 import subprocess
 import sys
 import time
@@ -23,7 +22,6 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only, no display; before pyplot is imported
 import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
 
 from e3flow import distributed  # noqa: E402
 from e3flow.train import TrainConfig, Trainer, checkpoint_folder  # noqa: E402
@@ -44,9 +42,6 @@ JOB_OBS_STEPS = 1
 #: attempts succeeded, docs/compare.md)
 DEMO_NOISE: dict[str, tuple[float, float]] = {"storing_toys": (0.006, 3.0), "stack_blocks": (0.006, 3.0),
                                               "bottle_place": (0.0, 0.0), "assembly": (0.0, 0.0)}
-#: training processes on a CPU (distributed.launch; the global batch of 16 split over them): two 1-thread processes
-#: take 1.24x the steps of one 2-thread process on this 2-core machine (docs/training.md); a GPU machine trains in one
-JOB_CPU_PROCESSES = 2
 #: epochs between the twin validations that select checkpoints/best (when valid_episodes > 0)
 VALID_EVERY = 2
 
@@ -91,11 +86,6 @@ def collect_demos(task: str, demos: int, out: Path, workers: int, noise_pos: flo
                     "--out", str(out)], check=True)
 
 
-def default_processes() -> int:
-    """The job's training processes: one on a CUDA machine (its GPU), else JOB_CPU_PROCESSES, at most one a core."""
-    return 1 if torch.cuda.is_available() else max(1, min(JOB_CPU_PROCESSES, os.cpu_count() or 1))
-
-
 def train(cfg: TrainConfig, validate=None) -> dict:
     """One rank's training (module level: :func:`distributed.launch` sends it to its processes)."""
     return Trainer(cfg, evaluate=validate).train()
@@ -118,8 +108,9 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
             preset: str = "cpu", max_eval_steps: int | None = None, train_steps: int | None = None,
             valid_episodes: int = 0, lr: float = JOB_LR, n_obs_steps: int = JOB_OBS_STEPS,
             noise_pos: float | None = None, noise_rot_deg: float | None = None,
-            processes: int | None = None) -> dict:
-    """``processes``: training processes (:func:`distributed.launch`; None: :func:`default_processes`).
+            processes: int = 1) -> dict:
+    """``processes``: training processes, the batch split over them (:func:`distributed.launch`; one: no gain
+    measured that held on a 2-core CPU, docs/training.md).
     ``valid_episodes`` > 0: every VALID_EVERY epochs and at the end of training, that many twin episodes from
     VALID_SEED select checkpoints/best (which is then evaluated); 0 (the default): checkpoints/last.
     ``noise_pos``/``noise_rot_deg``: the demos' execution noise, each None = the task's (:func:`demo_noise`)."""
@@ -145,7 +136,6 @@ def run_job(task: str, demos: int, train_minutes: float, episodes: int, out: Pat
                       n_obs_steps=n_obs_steps, warmup_steps=50, checkpoint_every=1, max_minutes=train_minutes,
                       max_steps=train_steps,
                       eval_every=VALID_EVERY if valid_episodes else 0, eval_episodes=max(1, valid_episodes))
-    processes = default_processes() if processes is None else processes
     trained = distributed.launch(train, processes, cfg, validate)
     timings["train_s"] = round(time.monotonic() - t0, 1)
 

@@ -77,9 +77,9 @@ def launch(fn, processes: int, *args):
     """``fn(*args)`` in ``processes`` local processes joined as torchrun joins them (gloo over 127.0.0.1), the
     machine's cores shared out as threads; returns rank 0's result. One process: fn runs here.
 
-    On a small CPU, data parallelism beats threads: a cpu-preset step of batch 16 is overhead-bound, and two
-    1-thread processes of 8 samples each took 583 steps in 3 minutes where one 2-thread process took 472 (2-core
-    machine, 2026-12-21, docs/training.md). A rank's exception is raised here as itself (a UserError stays one line).
+    On a 2-core CPU two 1-thread processes took 1.24x the steps of one 2-thread process once and 1.0x on another
+    day (docs/training.md), so the apps default to one. A rank's exception is raised here as itself (a UserError
+    stays one line).
     """
     if processes == 1:
         return fn(*args)
