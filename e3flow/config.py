@@ -11,6 +11,8 @@ from e3flow.model.network import NetworkConfig
 METHODS = ("rectified_flow", "ddpm", "ddim", "meanflow", "alphaflow")
 #: inference steps when ``num_inference_steps`` is None (the paper's Tables 2 and 5)
 DEFAULT_STEPS = {"rectified_flow": 10, "ddpm": 100, "ddim": 10, "meanflow": 1, "alphaflow": 1}
+#: what the network may predict per method (generative.RectifiedFlow, Diffusion); MeanFlow's is fixed
+PREDICTIONS = {"rectified_flow": ("sample", "velocity"), "ddpm": ("sample", "epsilon"), "ddim": ("sample", "epsilon")}
 
 
 @dataclass
@@ -31,8 +33,9 @@ class E3FlowConfig(DictConfig):
     """Scale of the initial sample x0 at inference (a temperature; training always draws N(0, I)): 1 samples the
     learnt distribution, below 1 nearer its central chunk, 0 is deterministic."""
     prediction: str = "sample"
-    """Rectified flow's network output: 'sample' (the clean action chunk; the velocity follows) or 'velocity'
-    (generative.RectifiedFlow). The other methods predict what their papers do (DDPM/DDIM the noise)."""
+    """The network's output: 'sample' (the clean action chunk) for rectified flow and DDPM/DDIM, or rectified
+    flow's 'velocity', or DDPM/DDIM's 'epsilon' (the noise; unstable with this schedule: generative.Diffusion).
+    MeanFlow and alpha-Flow predict their average velocity and ignore it."""
     num_train_timesteps: int = 100
     """Diffusion steps of the DDPM/DDIM noise schedule (squared cosine)."""
     meanflow_ratio: float = 0.25
@@ -53,8 +56,10 @@ class E3FlowConfig(DictConfig):
             self.network = NetworkConfig.from_dict(self.network)
         if self.method not in METHODS:
             raise ValueError(f"E3FlowConfig.method must be one of {METHODS}, got {self.method!r}")
-        if self.prediction not in ("sample", "velocity"):
-            raise ValueError(f"E3FlowConfig.prediction must be 'sample' or 'velocity', got {self.prediction!r}")
+        allowed = PREDICTIONS.get(self.method, PREDICTIONS["rectified_flow"])
+        if self.prediction not in allowed:
+            raise ValueError(f"E3FlowConfig.prediction must be one of {allowed} for method {self.method!r}, "
+                             f"got {self.prediction!r}")
         if self.n_obs_steps < 1 or self.n_action_steps < 1:
             raise ValueError("E3FlowConfig.n_obs_steps and n_action_steps must be >= 1")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:

@@ -59,16 +59,24 @@ class RectifiedFlow:
 
 
 class Diffusion:
-    """DDPM (ancestral) or DDIM (eta = 0) with epsilon prediction and the squared-cosine schedule.
+    """DDPM (ancestral) or DDIM (eta = 0) with the squared-cosine schedule.
 
-    The model sees t = k / K for diffusion step k. ``step_noise`` (B, steps, T, Da) fixes DDPM's per-step noise
-    (for reproducible or rotated samples); without it the noise is drawn with torch's RNG.
+    ``prediction`` is what the network outputs: "sample", the clean chunk a_hat (as DP3's code), or "epsilon", the
+    noise (as Diffusion Policy). With this schedule sqrt(alpha_bar) at the first sampling step is 4.9e-4, so an
+    epsilon prediction's clean-chunk estimate (x - sqrt(1 - alpha_bar) eps) / sqrt(alpha_bar) multiplies the
+    network's error by ~2,000 (Diffusion Policy clips it to its [-1, 1] action range, which unit-RMS positions do not
+    have): a DP3 trained with it on StackBlocks sampled positions 13.6 m off (every pose unreachable); "sample"
+    needs no division by it. The model sees t = k / K for diffusion step k. ``step_noise`` (B, steps, T, Da) fixes
+    DDPM's per-step noise (for reproducible or rotated samples); without it the noise is drawn with torch's RNG.
     """
 
     n_times = 1
+    PREDICTIONS = ("sample", "epsilon")
 
-    def __init__(self, train_steps: int, steps: int, deterministic: bool):
-        self.K, self.steps, self.deterministic = train_steps, steps, deterministic
+    def __init__(self, train_steps: int, steps: int, deterministic: bool, prediction: str = "sample"):
+        if prediction not in self.PREDICTIONS:
+            raise ValueError(f"DDPM/DDIM prediction must be one of {self.PREDICTIONS}, got {prediction!r}")
+        self.K, self.steps, self.deterministic, self.prediction = train_steps, steps, deterministic, prediction
         s = 0.008
         f = torch.cos((torch.arange(train_steps + 1, dtype=torch.float64) / train_steps + s) / (1 + s) * math.pi / 2) ** 2
         betas = (1 - f[1:] / f[:-1]).clamp(max=0.999)
@@ -81,7 +89,8 @@ class Diffusion:
         k = (_uniforms(u, a)[:, 0] * self.K).long().clamp(max=self.K - 1)  # uniform over 0 .. K-1
         ab = _expand(self._ab(k, a), a)
         xk = ab.sqrt() * a + (1 - ab).sqrt() * x0
-        return (model(xk, (k.to(a.dtype) / self.K)[:, None]) - x0).pow(2).mean()
+        target = a if self.prediction == "sample" else x0
+        return (model(xk, (k.to(a.dtype) / self.K)[:, None]) - target).pow(2).mean()
 
     def sample(self, model: Model, x0: torch.Tensor, step_noise: torch.Tensor | None = None) -> torch.Tensor:
         ks = torch.linspace(self.K - 1, 0, self.steps).round().long().tolist()
@@ -90,8 +99,11 @@ class Diffusion:
             k_prev = ks[i + 1] if i + 1 < len(ks) else -1
             ab = self._ab(k, x)
             ab_prev = self._ab(k_prev, x) if k_prev >= 0 else torch.ones((), dtype=x.dtype, device=x.device)
-            eps = model(x, torch.full((x.shape[0], 1), k / self.K, dtype=x.dtype, device=x.device))
-            a_hat = (x - (1 - ab).sqrt() * eps) / ab.sqrt()
+            out = model(x, torch.full((x.shape[0], 1), k / self.K, dtype=x.dtype, device=x.device))
+            if self.prediction == "sample":
+                a_hat, eps = out, (x - ab.sqrt() * out) / (1 - ab).sqrt()
+            else:
+                a_hat, eps = (x - (1 - ab).sqrt() * out) / ab.sqrt(), out
             if self.deterministic:  # DDIM, eta = 0
                 x = ab_prev.sqrt() * a_hat + (1 - ab_prev).sqrt() * eps
             else:  # DDPM posterior q(x_{k_prev} | x_k, a_hat)
@@ -157,7 +169,8 @@ def make_method(cfg) -> RectifiedFlow | Diffusion | MeanFlow:
     if cfg.method == "rectified_flow":
         return RectifiedFlow(cfg.steps, cfg.prediction)
     if cfg.method in ("ddpm", "ddim"):
-        return Diffusion(cfg.num_train_timesteps, cfg.steps, deterministic=cfg.method == "ddim")
+        return Diffusion(cfg.num_train_timesteps, cfg.steps, deterministic=cfg.method == "ddim",
+                         prediction=cfg.prediction)
     if cfg.method == "meanflow":
         return MeanFlow(cfg.steps, cfg.meanflow_ratio)
     return MeanFlow(cfg.steps, cfg.meanflow_ratio, alpha=cfg.alpha)
