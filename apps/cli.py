@@ -22,8 +22,7 @@ import torch
 
 from apps import compare
 from apps.doctor import run_doctor
-from apps.job import (DEMO_NOISE, JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collection_seeds,
-                      run_job)
+from apps.job import DEMO_NOISE, JOB_LR, JOB_OBS_STEPS, add_noise_arguments, collection_seeds, run_job
 from apps.overfit import run_overfit, task_of_file
 from e3flow import __version__
 from e3flow.dataset import DemoDataset, read_hdf5
