@@ -90,7 +90,7 @@ def seconds_per_step(model, policy, data: dict, steps: int) -> float:
 def measure_rank(preset: str, B: int, steps: int) -> dict:
     """measure() in one of distributed.launch's processes: its share of the global batch B, DDP's averaged
     gradients; the step time is rank 0's."""
-    from e3flow import distributed
+    from e3flow import distributed  # here, not at the top: a --baseline checkout may predate the module
 
     ranks = distributed.ranks_from_env()
     distributed.start(ranks, torch.device("cpu"))
