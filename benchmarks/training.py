@@ -75,15 +75,22 @@ def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: st
 
 
 def seconds_per_step(model, policy, data: dict, steps: int) -> float:
-    """Mean wall time of ``steps`` training steps of ``model`` (the policy, or it in DDP) after one warm-up step."""
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
+    """Mean wall time of ``steps`` training steps of ``model`` (the policy, or it in DDP) after one warm-up step:
+    forward, backward, gradient clipping, AdamW and the EMA's update, as e3flow.train.Trainer takes them (the
+    optimizer as this checkout's trainer makes it, the EMA the checkout's own)."""
+    from e3flow.train import EMA  # the checkout's own (a --baseline runs its code)
+
+    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, fused=True)
+    ema = EMA(policy)
     for i in range(steps + 1):
         if i == 1:
             t0 = time.perf_counter()
         loss, _ = model(data)
-        opt.zero_grad()
+        opt.zero_grad(set_to_none=True)
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0, foreach=True)
         opt.step()
+        ema.update(policy, 0.99)
     return (time.perf_counter() - t0) / steps
 
 

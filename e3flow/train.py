@@ -196,10 +196,9 @@ class EMA:
 
     @torch.no_grad()
     def update(self, model: torch.nn.Module, decay: float) -> None:
-        for e, p in zip(self.model.parameters(), model.parameters()):
-            e.lerp_(p, 1 - decay)
-        for e, b in zip(self.model.buffers(), model.buffers()):
-            e.copy_(b)
+        # one call over all ~370 parameters instead of one lerp_ each
+        torch._foreach_lerp_(list(self.model.parameters()), list(model.parameters()), 1 - decay)
+        torch._foreach_copy_(list(self.model.buffers()), list(model.buffers()))
 
 
 def checkpoint_folder(run: str | Path) -> Path:
@@ -367,8 +366,9 @@ class Trainer:
         self.sampler = torch.utils.data.DistributedSampler(self.train_set, num_replicas=self.ranks.world,
                                                            rank=self.ranks.rank, shuffle=True, seed=cfg.seed)
         self.steps_per_epoch = math.ceil(len(self.train_set) / cfg.batch_size)
+        # fused: one kernel over all ~370 parameters instead of ~10 small ops each
         self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, betas=cfg.betas,
-                                           weight_decay=cfg.weight_decay)
+                                           weight_decay=cfg.weight_decay, fused=True)
         self.ema = EMA(self.policy) if self.ranks.is_main else None
         validates = self.ranks.is_main and cfg.valid_every
         self.valid_batch = self._valid_batch() if validates else None
@@ -542,7 +542,7 @@ class Trainer:
                 self._check_finite("loss", step_loss)
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip))
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.policy.parameters(), cfg.grad_clip, foreach=True))
                 self._check_finite("gradient norm", grad_norm)
                 # by time: the ranks' clocks differ slightly, their mean rate is every rank's
                 lr = distributed.mean(self.lr_at(self.step, self.train_seconds), self.device) \
