@@ -1,5 +1,6 @@
-"""Training throughput (samples/s, forward + backward + AdamW step) per preset, and a side-by-side comparison
-with another checkout of this project (e.g. a git worktree of an older commit) on the same batch and weights.
+"""Training throughput (samples/s of a step as the trainer takes it: forward, backward, clipping, AdamW) per
+preset, and a side-by-side comparison with another checkout of this project (e.g. a git worktree of an older
+commit) on the same batch and weights.
 
     .venv/bin/python benchmarks/training.py [--steps 3] [--presets cpu paper] [--baseline /tmp/oldmain]
     .venv/bin/python benchmarks/training.py --processes 2     # also: the batch split over 2 processes (DDP, gloo)
@@ -27,8 +28,8 @@ import torch
 
 #: NetworkConfig overrides that make this checkout's network the baseline's (2026-12-15 main, 82f2f72): its U-Net
 #: normalised each time step alone (the default is now statistics over the sequence: same parameters, same cost),
-#: and its cpu preset had no landmarks (8 since 2026-12-21)
-SAME_NETWORK = {"unet_norm": "step", "landmarks": 0}
+#: it had no robot-base input (since 2026-12-20) and its cpu preset no landmarks (8 since 2026-12-21)
+SAME_NETWORK = {"unet_norm": "step", "landmarks": 0, "base_position": False}
 #: cpu at the default job's batch, paper at the largest batch that trains in seconds per step here
 BATCHES = {"cpu": 16, "paper": 2}
 
@@ -61,7 +62,10 @@ def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: st
     ``network``: NetworkConfig overrides."""
     policy = make_policy(preset, network)
     if state_in:
-        policy.load_state_dict(torch.load(state_in))
+        # every weight of this checkout's policy from the state; buffers it predates (e.g. the normaliser's
+        # action_pos_scale, identity here: nothing is fitted) are left out
+        own = policy.state_dict()
+        policy.load_state_dict({k: v for k, v in torch.load(state_in).items() if k in own})
     data = batch(B)
     with_graph = _supports_graph(policy)
     if with_graph:  # the dataset computes it once per frame at loading, not in the step
@@ -76,21 +80,22 @@ def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: st
 
 def seconds_per_step(model, policy, data: dict, steps: int) -> float:
     """Mean wall time of ``steps`` training steps of ``model`` (the policy, or it in DDP) after one warm-up step:
-    forward, backward, gradient clipping, AdamW and the EMA's update, as e3flow.train.Trainer takes them (the
-    optimizer as this checkout's trainer makes it, the EMA the checkout's own)."""
-    from e3flow.train import EMA  # the checkout's own (a --baseline runs its code)
+    forward, backward, gradient clipping and the checkout's own optimizer (e3flow.train.make_optimizer; plain AdamW
+    for a --baseline that predates it), as e3flow.train.Trainer takes them; not the EMA's update (rank 0's
+    bookkeeping, whose signature older checkouts do not share: docs/training.md has its cost)."""
+    from e3flow import train  # the checkout's own (a --baseline runs its code)
 
-    opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, fused=True)
-    ema = EMA(policy)
+    make = getattr(train, "make_optimizer", lambda model, cfg: torch.optim.AdamW(model.parameters(), lr=cfg.lr))
+    cfg = train.TrainConfig(lr=1e-4)
+    opt = make(policy, cfg)
     for i in range(steps + 1):
         if i == 1:
             t0 = time.perf_counter()
         loss, _ = model(data)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0, foreach=True)
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip, foreach=True)
         opt.step()
-        ema.update(policy, 0.99)
     return (time.perf_counter() - t0) / steps
 
 
@@ -155,7 +160,7 @@ def main() -> None:
     p.add_argument("--baseline", type=Path, help="another checkout of this project to compare with")
     p.add_argument("--processes", type=int, default=1, help="also split each batch over this many processes")
     args = p.parse_args()
-    print(f"CPU, {torch.get_num_threads()} threads; forward + backward + AdamW step, mean of {args.steps} steps")
+    print(f"CPU, {torch.get_num_threads()} threads; forward, backward, clipping, AdamW, mean of {args.steps} steps")
     for preset in args.presets:
         B = BATCHES[preset]
         if args.baseline:

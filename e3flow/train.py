@@ -201,6 +201,13 @@ class EMA:
         torch._foreach_copy_(list(self.model.buffers()), list(model.buffers()))
 
 
+def make_optimizer(model: torch.nn.Module, cfg: "TrainConfig") -> torch.optim.Optimizer:
+    """The trainer's AdamW over ``model``'s parameters. Fused: one kernel over all ~370 parameters of the cpu
+    preset instead of ~10 small ops each (benchmarks/training.py steps with it too)."""
+    return torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay,
+                             fused=True)
+
+
 def checkpoint_folder(run: str | Path) -> Path:
     """A run folder -> its checkpoints/best, else checkpoints/last, else the folder itself (with config.json)."""
     run = Path(run)
@@ -366,9 +373,7 @@ class Trainer:
         self.sampler = torch.utils.data.DistributedSampler(self.train_set, num_replicas=self.ranks.world,
                                                            rank=self.ranks.rank, shuffle=True, seed=cfg.seed)
         self.steps_per_epoch = math.ceil(len(self.train_set) / cfg.batch_size)
-        # fused: one kernel over all ~370 parameters instead of ~10 small ops each
-        self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=cfg.lr, betas=cfg.betas,
-                                           weight_decay=cfg.weight_decay, fused=True)
+        self.optimizer = make_optimizer(self.policy, cfg)
         self.ema = EMA(self.policy) if self.ranks.is_main else None
         validates = self.ranks.is_main and cfg.valid_every
         self.valid_batch = self._valid_batch() if validates else None

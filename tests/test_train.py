@@ -16,7 +16,7 @@ from apps.cli import training_seeds
 from e3flow.dataset import DemoDataset
 from e3flow.errors import UserError
 from e3flow.policy import E3FlowPolicy
-from e3flow.train import TrainConfig, Trainer, ema_decay_at, image_effect, lr_factor, validation_errors
+from e3flow.train import EMA, TrainConfig, Trainer, ema_decay_at, image_effect, lr_factor, validation_errors
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -285,6 +285,23 @@ def test_ema_decay_follows_the_power_law_warmup(tmp_path):
     three.train()
     decays = [e.value for e in tensorboard_events(tmp_path / "three").Scalars("train/ema_decay")]
     assert decays == pytest.approx([ema_decay_at(k) for k in (1, 2, 3)], rel=1e-6)
+
+
+def test_ema_update_moves_each_parameter_by_one_minus_decay_and_copies_buffers():
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+    ema = EMA(model)
+    start = [p.clone() for p in ema.model.parameters()]
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p))
+    model.train()(torch.randn(8, 3))  # running statistics and the int64 batch counter change
+    ema.update(model, 0.9)
+    for e, s, p in zip(ema.model.parameters(), start, model.parameters()):
+        torch.testing.assert_close(e, 0.9 * s + 0.1 * p)
+    for e, b in zip(ema.model.buffers(), model.buffers()):
+        assert torch.equal(e, b)
+    assert int(ema.model[1].num_batches_tracked) == 1
 
 
 def test_event_windows_end_at_the_last_pose_before_each_gripper_change(tmp_path):
