@@ -84,6 +84,9 @@ class TrainConfig(DictConfig):
     """Image fusion of the policy (E3FlowConfig.fusion)."""
     landmarks: int | None = None
     """Landmark vectors of E3Flow's point encoder (NetworkConfig.landmarks; None: the preset's, 0: none)."""
+    wrist_vectors: int | None = None
+    """l=1 vectors E3Flow's wrist image gives in the gripper's frame (NetworkConfig.wrist_vectors; None: the
+    preset's, 0: none)."""
     n_obs_steps: int = 2
     """Observation steps To the policy reads (E3FlowConfig.n_obs_steps): the point encoder's cost is per step, so
     To = 1 trains ~1.6x faster on a CPU (docs/training.md)."""
@@ -162,9 +165,17 @@ class TrainConfig(DictConfig):
             raise ValueError(f"TrainConfig.ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if not self.ema_power > 0:
             raise ValueError(f"TrainConfig.ema_power must be > 0, got {self.ema_power!r}")
-        if self.landmarks is not None and (self.landmarks < 0 or self.architecture != "e3flow"):
-            raise ValueError(f"TrainConfig.landmarks must be >= 0 and is E3Flow's (architecture 'e3flow'), got "
-                             f"{self.landmarks!r} with architecture {self.architecture!r}")
+        for name, value in self.network_overrides().items():
+            if value < 0 or self.architecture != "e3flow":
+                raise ValueError(f"TrainConfig.{name} must be >= 0 and is E3Flow's (architecture 'e3flow'), got "
+                                 f"{value!r} with architecture {self.architecture!r}")
+        if self.wrist_vectors and self.fusion == "none":
+            raise ValueError(f"TrainConfig.wrist_vectors {self.wrist_vectors} needs the wrist image: fusion 'fem' or "
+                             f"'cat', not 'none'")
+
+    def network_overrides(self) -> dict:
+        """The NetworkConfig fields this config sets (landmarks, wrist_vectors); the preset keeps the others."""
+        return {name: getattr(self, name) for name in ("landmarks", "wrist_vectors") if getattr(self, name) is not None}
 
     @classmethod
     def from_json(cls, path: Path) -> "TrainConfig":
@@ -345,7 +356,7 @@ class Trainer:
         random.seed(cfg.seed)
         policy_cfg = E3FlowConfig.preset(cfg.preset, architecture=cfg.architecture, method=cfg.method, fusion=cfg.fusion,
                                          n_obs_steps=cfg.n_obs_steps,
-                                         network={} if cfg.landmarks is None else {"landmarks": cfg.landmarks})
+                                         network=cfg.network_overrides())
         self.windows = dict(horizon=policy_cfg.horizon, n_obs_steps=policy_cfg.n_obs_steps)  # the datasets' windows
         # the datasets load and serve the head camera's image only for a policy that reads it (DP)
         self.reads_head_image = policy_cfg.network.architecture == "dp" and policy_cfg.network.head_image

@@ -283,9 +283,10 @@ def random_observation(B=2, To=2, N=80):
                 base_pos=torch.randn(B, 3))
 
 
-@pytest.mark.parametrize("fusion,landmarks", [("fem", 0), ("cat", 0), ("none", 0), ("fem", 2)])
-def test_whole_network_equivariant(fusion, landmarks):
-    net = randomise(E3FlowNetwork(tiny_config(fusion=fusion, landmarks=landmarks)))
+@pytest.mark.parametrize("fusion,landmarks,wrist_vectors", [("fem", 0, 0), ("cat", 0, 0), ("none", 0, 0), ("fem", 2, 0),
+                                                             ("cat", 0, 2)])
+def test_whole_network_equivariant(fusion, landmarks, wrist_vectors):
+    net = randomise(E3FlowNetwork(tiny_config(fusion=fusion, landmarks=landmarks, wrist_vectors=wrist_vectors)))
     obs = random_observation()
     x, t = torch.randn(2, 16, 9, 3), torch.rand(2, 1)
     v = net.denoise(x, t, net.encode(**obs))
@@ -296,6 +297,21 @@ def test_whole_network_equivariant(fusion, landmarks):
                    eef_pos=(obs["eef_pos"] - c[:, None]) @ R.T + c[:, None], eef_rot=R @ obs["eef_rot"],
                    base_pos=(obs["base_pos"] - c) @ R.T + c)
         assert rel_err(net.denoise(D(R) @ x, t, net.encode(**rot)), D(R) @ v) < TOL
+
+
+def test_wrist_vectors_are_the_image_coefficients_in_the_gripper_frame():
+    obs = random_observation(To=1)
+    net = randomise(E3FlowNetwork(tiny_config(n_obs_steps=1, wrist_vectors=2)))
+    cond = net.encode(**obs)  # (B, n, visual 8 + wrist 2 + proprio 5): the vectors follow the fused feature
+    vectors = cond[..., 8:10]
+    _, pooled = net.image(obs["image"][:, 0])
+    c = net.wrist_vectors.coefficients(pooled).unflatten(-1, (3, 2))
+    assert rel_err(vectors[:, 1:4], obs["eef_rot"][:, 0] @ c) < TOL
+    assert torch.equal(vectors[:, 0], torch.zeros_like(vectors[:, 0])) and not vectors[:, 4:].any()
+    other = net.encode(**dict(obs, image=obs["image"].flip(0)))  # each scene gets the other's image
+    assert (other[:, 1:4, 8:10] - vectors[:, 1:4]).abs().max() > 1e-3  # the image moves the vectors
+    with pytest.raises(ValueError, match="wrist_vectors .* needs the wrist image"):
+        NetworkConfig(fusion="none", wrist_vectors=1)
 
 
 def test_condition_sees_the_robot_base_when_configured():

@@ -404,7 +404,7 @@ def test_training_seeds_are_the_runs_own_demos(tmp_path):
     assert training_seeds(run, 2) == [int(n.split("_")[-1]) for n in names[:2]]
 
 
-def test_landmarks_setting_reaches_the_saved_policy_and_bad_values_are_refused(tmp_path):
+def test_landmarks_and_wrist_vectors_reach_the_policy_and_bad_values_are_refused(tmp_path):
     torch.set_num_threads(1)
     data = make_file(tmp_path / "d.hdf5")
     cfg = dict(data=str(data), batch_size=8, warmup_steps=1, fusion="none", augment=False, max_steps=1, valid_every=0)
@@ -417,3 +417,11 @@ def test_landmarks_setting_reaches_the_saved_policy_and_bad_values_are_refused(t
         TrainConfig(landmarks=-1)
     with pytest.raises(ValueError, match="architecture 'dp'"):
         TrainConfig(architecture="dp", landmarks=2)
+    # the wrist image's vectors the same way (NetworkConfig.wrist_vectors), with a fusion that reads the image
+    wrist = Trainer(TrainConfig(**{**cfg, "fusion": "fem"}, out=str(tmp_path / "wrist"), wrist_vectors=2)).policy
+    assert wrist.config.network.wrist_vectors == 2 and wrist.network.wrist_vectors.k == 2
+    assert Trainer(TrainConfig(**cfg, out=str(tmp_path / "no wrist"))).policy.network.wrist_vectors is None
+    with pytest.raises(ValueError, match="TrainConfig.wrist_vectors 2 needs the wrist image"):
+        TrainConfig(fusion="none", wrist_vectors=2)
+    with pytest.raises(ValueError, match="TrainConfig.wrist_vectors must be >= 0"):
+        TrainConfig(wrist_vectors=-1)

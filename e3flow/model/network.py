@@ -26,7 +26,7 @@ from torch import nn
 
 from e3flow.errors import DictConfig
 from e3flow.model.baselines import DP3Network, DPNetwork
-from e3flow.model.fusion import FUSION_MODES, Fusion
+from e3flow.model.fusion import FUSION_MODES, Fusion, WristVectors
 from e3flow.model.image_encoder import ResNet18
 from e3flow.model.point_encoder import PointCloudEncoder
 from e3flow.model.proprio import ACTION_CHANNELS, PROPRIO_CHANNELS, action_to_irreps, irreps_to_action, proprio_to_irreps
@@ -64,7 +64,7 @@ DP3_PRESETS = {
                 unet_down_dims=(84, 168), unet_kernel=5, time_dim=32),
 }
 #: fields added to NetworkConfig after checkpoints were saved, with the value those checkpoints' networks had
-FIELDS_ADDED_SINCE = {"base_position": False, "landmarks": 0}
+FIELDS_ADDED_SINCE = {"base_position": False, "landmarks": 0, "wrist_vectors": 0}
 #: NetworkConfig.preset(name, architecture): overrides of the defaults (every architecture has the same names)
 ARCHITECTURE_PRESETS = {"e3flow": PRESETS, "dp": DP_PRESETS, "dp3": DP3_PRESETS}
 assert all(sorted(p) == sorted(PRESETS) for p in ARCHITECTURE_PRESETS.values())
@@ -95,6 +95,9 @@ class NetworkConfig(DictConfig):
     landmarks: int = 0
     """Soft-attention centroids of the first encoder level's nodes given to the U-Net as exact position vectors
     (point_encoder.Landmarks; this project's addition, 0: none, the paper's encoder)."""
+    wrist_vectors: int = 0
+    """l=1 vectors the wrist image gives the U-Net in the gripper's frame (fusion.WristVectors; this project's
+    addition, 0: none, the paper's network). Needs a fusion that reads the image."""
     knn_k: int = 16
     """Neighbours per point in the graph."""
     attention_heads: int = 4
@@ -146,6 +149,9 @@ class NetworkConfig(DictConfig):
             raise ValueError(f"NetworkConfig.architecture must be one of {ARCHITECTURES}, got {self.architecture!r}")
         if self.fusion not in FUSION_MODES:
             raise ValueError(f"NetworkConfig.fusion must be one of {FUSION_MODES}, got {self.fusion!r}")
+        if self.wrist_vectors < 0 or (self.wrist_vectors and self.fusion == "none"):
+            raise ValueError(f"NetworkConfig.wrist_vectors must be >= 0 and needs the wrist image (fusion 'fem' or "
+                             f"'cat'), got {self.wrist_vectors!r} with fusion {self.fusion!r}")
         if self.unet_norm not in UNET_NORMS:
             raise ValueError(f"NetworkConfig.unet_norm must be one of {UNET_NORMS}, got {self.unet_norm!r}")
         if len(self.encoder_channels) != len(self.encoder_points):
@@ -187,14 +193,16 @@ class E3FlowNetwork(nn.Module):
                                         cfg.landmarks)
         self.fusion = Fusion(cfg.fusion, cfg.visual_dim, cfg.image_dim, cfg.attention_heads)
         self.image = ResNet18(cfg.image_dim, cfg.image_width) if self.fusion.uses_image else None
-        self.cond_channels = cfg.n_obs_steps * (cfg.visual_dim + cfg.landmarks + PROPRIO_CHANNELS + cfg.base_position)
+        self.wrist_vectors = WristVectors(cfg.lmax, cfg.image_dim, cfg.wrist_vectors) if cfg.wrist_vectors else None
+        self.cond_channels = cfg.n_obs_steps * (cfg.visual_dim + cfg.landmarks + cfg.wrist_vectors + PROPRIO_CHANNELS
+                                                + cfg.base_position)
         self.unet = SphericalTemporalUNet(cfg.lmax, ACTION_CHANNELS, self.cond_channels, cfg.unet_down_dims,
                                           cfg.unet_kernel, cfg.time_dim, cfg.n_times, norm=cfg.unet_norm)
 
     def encode(self, point_cloud, image, eef_pos, eef_rot, gripper, center, point_graph=None, base_pos=None,
                **extra) -> torch.Tensor:
-        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + landmarks + 4 or 5)). See the
-        module docstring.
+        """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + landmarks + wrist_vectors + 4 or
+        5)). See the module docstring.
 
         point_graph (B, To, G) or None: the first encoder level's graph of each cloud (PointCloudEncoder.forward).
         base_pos (B, 3): the robot base's position, required with ``base_position`` (ignored without).
@@ -212,14 +220,17 @@ class E3FlowNetwork(nn.Module):
             if image is None:
                 raise ValueError(f"fusion {self.cfg.fusion!r} needs the eye-in-hand image")
             tokens, pooled = self.image(image.flatten(0, 1))
-        f = torch.cat([self.fusion(f, tokens, pooled), marks], dim=-1).unflatten(0, (B, To))
+        parts = [self.fusion(f, tokens, pooled), marks]
+        if self.wrist_vectors is not None:
+            parts.append(self.wrist_vectors(pooled, eef_rot.flatten(0, 1)))
+        f = torch.cat(parts, dim=-1).unflatten(0, (B, To))
         base = None
         if self.cfg.base_position:
             if base_pos is None:
                 raise ValueError("NetworkConfig.base_position needs base_pos, the robot base's position (B, 3)")
             base = (base_pos - center).unsqueeze(1).expand(B, To, 3)
         proprio = proprio_to_irreps(eef_pos - center.unsqueeze(1), eef_rot, gripper, self.cfg.lmax, base)
-        cond = torch.cat([f, proprio], dim=-1)  # (B, To, n, C + landmarks + 4 or 5)
+        cond = torch.cat([f, proprio], dim=-1)  # (B, To, n, C + landmarks + wrist_vectors + 4 or 5)
         return cond.transpose(1, 2).flatten(2)
 
     def prepare(self, cond: torch.Tensor) -> list[torch.Tensor]:
