@@ -64,6 +64,7 @@ METHODS: dict[str, Method] = {
     "sdp_ddim": Method({"method": "ddim"}, "SDP setting: E3Flow's network, DDIM-10"),
     "e3flow_pcd": Method({"fusion": "none"}, "E3Flow PCD only (no image, RF-10)"),
     "e3flow_cat": Method({"fusion": "cat"}, "E3Flow, image by concatenation (RF-10)"),
+    "e3flow_wrist": Method({"wrist_vectors": 4}, "E3Flow + 4 wrist-image vectors in the gripper frame (RF-10, FEM)"),
     "meanflow": Method({"method": "meanflow"}, "E3Flow's network, MeanFlow-1"),
     "dp": Method({"architecture": "dp", "method": "ddpm"}, "DP (2 cameras' images, CNN U-Net, DDPM-100)"),
     "dp3": Method({"architecture": "dp3", "method": "ddim"}, "DP3 (point MLP, CNN U-Net, DDIM-10)"),

@@ -42,6 +42,7 @@ def test_method_table_maps_to_train_config_values(tmp_path):
     assert (cfg["sdp_ddim"].architecture, cfg["sdp_ddim"].method) == ("e3flow", "ddim")
     assert (cfg["e3flow_pcd"].method, cfg["e3flow_pcd"].fusion) == ("rectified_flow", "none")
     assert cfg["e3flow_cat"].fusion == "cat" and cfg["meanflow"].method == "meanflow"
+    assert cfg["e3flow_wrist"].wrist_vectors == 4 and cfg["e3flow"].wrist_vectors is None
     assert (cfg["dp"].architecture, cfg["dp"].method) == ("dp", "ddpm")
     assert (cfg["dp3"].architecture, cfg["dp3"].method) == ("dp3", "ddim")
     for c in cfg.values():  # the default job's recipe, the cell's subset, seed and budget
