@@ -310,6 +310,11 @@ def test_wrist_vectors_are_the_image_coefficients_in_the_gripper_frame():
     assert torch.equal(vectors[:, 0], torch.zeros_like(vectors[:, 0])) and not vectors[:, 4:].any()
     other = net.encode(**dict(obs, image=obs["image"].flip(0)))  # each scene gets the other's image
     assert (other[:, 1:4, 8:10] - vectors[:, 1:4]).abs().max() > 1e-3  # the image moves the vectors
+    fresh = E3FlowNetwork(tiny_config(n_obs_steps=1, wrist_vectors=2))  # untrained: as if without the vectors
+    fresh_vectors = fresh.encode(**obs)[..., 8:10]
+    assert not fresh_vectors.any()
+    (fresh_vectors * torch.randn_like(fresh_vectors)).sum().backward()
+    assert fresh.wrist_vectors.coefficients.weight.grad.abs().max() > 0  # yet they learn
     with pytest.raises(ValueError, match="wrist_vectors .* needs the wrist image"):
         NetworkConfig(fusion="none", wrist_vectors=1)
 

@@ -61,6 +61,10 @@ class WristVectors(nn.Module):
         super().__init__()
         self.lmax, self.k = lmax, k
         self.coefficients = nn.Linear(image_dim, 3 * k)
+        # zero: the untrained network is the one without the vectors (random ones put random offsets into every
+        # chunk: held-out error 39.4 against 36.4 mm at 940 steps); the weights still get gradients
+        nn.init.zeros_(self.coefficients.weight)
+        nn.init.zeros_(self.coefficients.bias)
 
     def forward(self, pooled: torch.Tensor, eef_rot: torch.Tensor) -> torch.Tensor:
         """pooled (B, image_dim), eef_rot (B, 3, 3) -> (B, n, K): the vectors in the l=1 rows, zero elsewhere."""
