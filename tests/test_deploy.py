@@ -157,9 +157,13 @@ def test_an_expert_demo_runs_on_the_simulated_arm(expert_demos):
     """The --dry-run path: piper_sdk over the virtual CAN bus, the simulated arm, real time."""
     seed, actions = expert_demos["StackBlocks-v1"][0]
     arm = SimulatedPiper("piper_test_demo", READY_QPOS)
+    # The simulated arm shares this process's GIL and the CI machine's two shared cores: CI once saw a 68 ms gap
+    # in its feedback (the machine at 50% steal), a stall of the test machine, not of the loop. The 50 ms limit
+    # itself is test_stale_feedback_stops_the_loop_and_it_still_parks's.
+    safety = SafetyLayer.for_piper(stale_feedback_s=0.25)
     try:
         loop = DeployLoop(ScriptedPolicy(actions), PiperSDKBackend("piper_test_demo", virtual=True), dict,
-                          clock=WallClock())
+                          clock=WallClock(), safety=safety)
         result = loop.run(max_steps=len(actions))
         assert result.stopped_by == "" and not result.refused_chunks and result.steps == len(actions)
         assert result.parked and not arm.enabled.any()  # parked, then disabled
