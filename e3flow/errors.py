@@ -1,4 +1,5 @@
-"""One error style for users: an expected error is one line naming the file and the problem, exit code 2.
+"""One error style for users: an expected error is one line naming the file and the problem, exit code 2
+(Ctrl-C: one line, 130).
 
     sys.exit(run_main(main))        # main(argv) -> exit code; ``--debug`` anywhere in argv shows the traceback
 
@@ -39,6 +40,11 @@ def run_main(main: Callable[[list[str]], int], argv: list[str] | None = None) ->
         message = e.args[0] if isinstance(e, KeyError) and e.args else str(e)
         print(f"error: {message} (--debug for the traceback)", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as e:  # Ctrl-C; a training run stopped with its checkpoint says so
+        if "--debug" in argv:
+            raise
+        print(f"interrupted{': ' + str(e) if str(e) else ''}", file=sys.stderr)
+        return 130
 
 
 def _matches(value, hint) -> bool:

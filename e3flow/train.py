@@ -46,6 +46,7 @@ from e3flow.model.fusion import FUSION_MODES
 from e3flow.model.network import ARCHITECTURES, PRESETS
 from e3flow.model.point_encoder import first_level_graph
 from e3flow.policy import E3FlowPolicy
+from e3flow.stop_requests import StopRequests, TrainingInterrupted
 
 #: the allowed values of TrainConfig's choice fields (also the CLI's choices; the task names are the task side's,
 #: checked by the application that evaluates them)
@@ -525,14 +526,17 @@ class Trainer:
                                            drop_last=len(self.train_set) > cfg.batch_size)
 
     def train(self) -> dict:
+        """Train to the end of the budget. The first Ctrl-C or SIGTERM ends the run after the step in progress,
+        with a checkpoint, by raising TrainingInterrupted (the same command resumes); a second one at once."""
         try:
-            progress = self._train()
+            with StopRequests() as stop:
+                progress = self._train(stop)
             distributed.barrier()  # no rank leaves while rank 0 still writes
             return progress
         finally:
             distributed.stop()
 
-    def _train(self) -> dict:
+    def _train(self, stop: StopRequests) -> dict:
         cfg = self.cfg
         t_start, seconds_before = self.clock(), self.train_seconds
         if cfg.max_minutes is not None and seconds_before > 60 * cfg.max_minutes:
@@ -544,8 +548,8 @@ class Trainer:
         main = self.ranks.is_main
         bar = self._progress_bar()
         by_minutes = cfg.max_steps is None and cfg.max_minutes is not None
-        lr, done = self.lr_at(self.step, self.train_seconds), False
-        while self.epoch < cfg.epochs and not done:
+        lr, done, stopped = self.lr_at(self.step, self.train_seconds), False, False
+        while self.epoch < cfg.epochs and not done and not stopped:
             # the epoch's batches depend on the seed and the epoch only, so a resumed epoch skips the ones done
             loader = self._loader()
             self.policy.train()
@@ -585,6 +589,9 @@ class Trainer:
                     bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", step=self.step, epoch=self.epoch)
                 out_of_time = distributed.any_rank(  # every rank stops at the same step
                     cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes, self.device)
+                stopped = distributed.any_rank(stop.requested is not None, self.device)
+                if stopped:
+                    break
                 if (cfg.max_steps is not None and self.step >= cfg.max_steps) or out_of_time:
                     done = True
                     break
@@ -597,18 +604,21 @@ class Trainer:
                       # of this rank's epoch (rank 0's in the log): the time spent waiting for batches
                       "data_wait_fraction": waited / max(time.monotonic() - t_epoch, 1e-9)}
             if main:
-                self._end_of_epoch(record, finished, done)
+                self._end_of_epoch(record, finished, done, stopped)
             distributed.barrier()  # the others wait for rank 0's evaluation and checkpoint
         bar.close()
         if main:
             self.tensorboard.close()
             self._tensorboard = None
+        if stopped:
+            raise TrainingInterrupted(f"{self.out}: training stopped by {stop.requested or 'another rank'} at step "
+                                      f"{self.step} (epoch {self.epoch}) with a checkpoint; the same command resumes")
         return self.progress()
 
-    def _end_of_epoch(self, record: dict, finished: bool, done: bool) -> None:
+    def _end_of_epoch(self, record: dict, finished: bool, done: bool, stopped: bool = False) -> None:
         """Rank 0: validation errors (every valid_every epochs and at the end), evaluate (every eval_every epochs and
-        at the end; checkpoints/best by its success, a tie to the later), log, checkpoint (every checkpoint_every and
-        at the end)."""
+        at the end; checkpoints/best by its success, a tie to the later), log, checkpoint (every checkpoint_every, at
+        the end, and when stopped on request)."""
         cfg = self.cfg
         if cfg.valid_every and (done or (finished and self.epoch % cfg.valid_every == 0)):
             if self.valid_batch is not None:
@@ -623,7 +633,7 @@ class Trainer:
                 self.best = summary["success_rate"]
                 self.save("best")
         self.log(record)
-        if done or (finished and (self.epoch % cfg.checkpoint_every == 0 or self.epoch >= cfg.epochs)):
+        if done or stopped or (finished and (self.epoch % cfg.checkpoint_every == 0 or self.epoch >= cfg.epochs)):
             self.save("last")
 
     def progress(self) -> dict:

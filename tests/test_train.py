@@ -3,6 +3,8 @@
 import itertools
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -14,8 +16,9 @@ import torch
 
 from apps.cli import training_seeds
 from e3flow.dataset import DemoDataset
-from e3flow.errors import UserError
+from e3flow.errors import UserError, run_main
 from e3flow.policy import E3FlowPolicy
+from e3flow.stop_requests import TrainingInterrupted
 from e3flow.train import EMA, TrainConfig, Trainer, ema_decay_at, image_effect, lr_factor, validation_errors
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -172,6 +175,38 @@ def test_time_budget_is_the_runs_total_across_resumes(tmp_path):
     again = Trainer(cfg)  # resumes: the budget is spent, so it trains no further
     again.train()
     assert again.step == first.step and again.train_seconds == first.train_seconds
+
+
+def test_a_stop_signal_ends_the_step_with_a_checkpoint_and_the_run_resumes_there(tmp_path, capsys):
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+    cfg = TrainConfig(data=str(data), out=str(tmp_path / "run"), batch_size=8, lr=1e-3, warmup_steps=1, epochs=50,
+                      fusion="none", augment=False, checkpoint_every=100, max_steps=8)
+    trainer = Trainer(cfg)
+    optimizer_step = trainer.optimizer.step
+
+    def step_then_signal():  # SIGTERM (what `kill` sends) during the third step, inside the first epoch (5 batches)
+        optimizer_step()
+        if trainer.step == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    trainer.optimizer.step = step_then_signal
+    with pytest.raises(TrainingInterrupted, match="stopped by SIGTERM at step 3 .epoch 0. with a checkpoint"):
+        trainer.train()
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are given back
+    resumed = Trainer(cfg)  # no epoch had ended and checkpoint_every is 100: this checkpoint is the stop's
+    assert (resumed.step, resumed.epoch, resumed.epoch_step) == (3, 0, 3)
+    resumed.train()
+    assert resumed.step == 8
+    events = tensorboard_events(tmp_path / "run")
+    assert [e.step for e in events.Scalars("train/loss")] == list(range(1, 9))  # no step lost or repeated
+
+    def interrupted(argv):
+        raise TrainingInterrupted("OUT: training stopped by SIGINT at step 3")
+
+    assert "SIGTERM: stopping after this step with a checkpoint" in capsys.readouterr().err
+    assert run_main(interrupted, []) == 130  # the CLI's one line
+    assert capsys.readouterr().err == "interrupted: OUT: training stopped by SIGINT at step 3\n"
 
 
 def test_devices_cpu_runs_cuda_is_refused_here_and_checkpoints_load_on_any_device(tmp_path):
