@@ -64,13 +64,14 @@ def mean(value: float, device: torch.device) -> float:
     return float(x) / dist.get_world_size()
 
 
-def any_rank(flag: bool, device: torch.device) -> bool:
-    """True on every rank when it is on one (a time budget runs out at slightly different times on each)."""
+def any_rank(flags: tuple[bool, ...], device: torch.device) -> tuple[bool, ...]:
+    """Each flag True on every rank when it is on one (a time budget runs out at slightly different times on
+    each); one all-reduce for all of them."""
     if not dist.is_initialized():
-        return flag
-    x = torch.tensor([float(flag)], device=device)
+        return tuple(flags)
+    x = torch.tensor([float(f) for f in flags], device=device)
     dist.all_reduce(x, op=dist.ReduceOp.MAX)
-    return bool(x)
+    return tuple(bool(v) for v in x.tolist())
 
 
 def launch(fn, processes: int, *args):

@@ -587,9 +587,9 @@ class Trainer:
                     else:
                         bar.update(1)
                     bar.set_postfix(loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", step=self.step, epoch=self.epoch)
-                out_of_time = distributed.any_rank(  # every rank stops at the same step
-                    cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes, self.device)
-                stopped = distributed.any_rank(stop.requested is not None, self.device)
+                out_of_time, stopped = distributed.any_rank((  # every rank stops at the same step
+                    cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes,
+                    stop.requested is not None), self.device)
                 if stopped:
                     break
                 if (cfg.max_steps is not None and self.step >= cfg.max_steps) or out_of_time:
