@@ -71,6 +71,15 @@ def _sum_of_ranks() -> tuple[int, int, int, int]:
     return ranks.world, ranks.rank, torch.get_num_threads(), int(x)
 
 
+def _flags_of_one_rank() -> tuple[bool, ...]:
+    """any_rank of flags each raised on one rank only (rank 1 runs out of time, rank 0 is asked to stop)."""
+    ranks = distributed.ranks_from_env()
+    distributed.start(ranks, torch.device("cpu"))
+    flags = distributed.any_rank((ranks.rank == 1, False, ranks.rank == 0), torch.device("cpu"))
+    distributed.stop()
+    return flags
+
+
 def _refuse_on_rank_1() -> None:
     if distributed.ranks_from_env().rank == 1:
         raise UserError("rank 1 refuses")
@@ -84,3 +93,8 @@ def test_launch_joins_local_processes_and_raises_a_ranks_error():
     assert threads == max(1, (os.cpu_count() or 1) // 2)  # the cores shared out
     with pytest.raises(UserError, match="rank 1 refuses"):  # as itself, not as a child-process failure
         distributed.launch(_refuse_on_rank_1, 2)
+
+
+def test_a_flag_raised_on_one_rank_is_seen_on_every_rank_in_one_reduce():
+    assert distributed.launch(_flags_of_one_rank, 2) == (True, False, True)  # rank 0's view of rank 1's flag
+    assert distributed.any_rank((True, False), torch.device("cpu")) == (True, False)  # one process: as given
