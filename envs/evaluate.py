@@ -24,6 +24,10 @@ from mani_skill.utils.registration import REGISTERED_ENVS
 
 from contract.observation import ObservationHistory, to_policy_obs
 from envs.seeds import EVAL_SEED  # noqa: F401  (re-exported: evaluation seeds start here)
+from robots.piper import FINGER_OPEN, FINGER_SQUEEZE
+
+#: a gripper command above it opens the fingers, below it closes them
+GRIPPER_MID = (FINGER_OPEN + FINGER_SQUEEZE) / 2
 
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
@@ -68,14 +72,21 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
             stage = 0
             chunk: list[torch.Tensor] = []
             frames, success, steps = [], False, 0
+            closed, release_mm = False, []
             while steps < limit:
-                history.push(to_policy_obs(obs))
+                now = to_policy_obs(obs)
+                history.push(now)
                 if not chunk:  # a new chunk when the last one is used up
                     out = policy.predict_action(history.stacked())
                     latencies.append(out["timing"]["total_ms"])
                     chunk = list(out["action"].unbind(1))
-                action = chunk.pop(0)
-                obs, _, terminated, truncated, info = env.step(action[0].cpu().numpy())
+                action = chunk.pop(0)[0].cpu().numpy()
+                opens = bool(action[9] > GRIPPER_MID)
+                if closed and opens:  # a release: how far the arm still is from the pose it is to release at
+                    gap = action[:3] - now["robot0_eef_pos"][0].numpy()
+                    release_mm.append(round(1000 * float(np.linalg.norm(gap)), 1))
+                closed = not opens
+                obs, _, terminated, truncated, info = env.step(action)
                 steps += 1
                 if stages:
                     stage = max(stage, twin.stage(start))
@@ -93,7 +104,8 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
                             "steps_held": len(twin.ik_held), "steps_projected": len(twin.ik_projected),
                             "steps_at_joint_limit": len(twin.ik_at_limit),
                             "joints_at_limit": joint_counts(twin.ik_at_limit),
-                            "stage": stages[stage] if stages else None, "final": final_state(twin)})
+                            "stage": stages[stage] if stages else None, "final": final_state(twin),
+                            "release_distance_mm": release_mm})
     finally:
         env.close()
     return results, latencies

@@ -14,19 +14,21 @@ from mani_skill.utils.structs.pose import Pose
 from contract.rotations import quat_xyzw_to_matrix
 from envs.evaluate import EVAL_SEED, evaluate, wilson_interval
 from envs.seeds import COLLECT_SEED, VALID_SEED, check_disjoint
-from robots.piper import FINGER_OPEN
+from robots.piper import FINGER_OPEN, FINGER_SQUEEZE
 
 
 class PoseStandIn:
-    """A cheap policy: every action is the TCP pose of the last observation (``offset`` m added), fingers open.
-    An offset of a metre or more is out of the arm's reach: every such pose fails its IK and is held."""
+    """A cheap policy: every action is the TCP pose of the last observation (``offset`` m added), fingers open
+    (closed in the first ``closed_chunks`` chunks). An offset of a metre or more is out of the arm's reach: every
+    such pose fails its IK and is held."""
 
-    def __init__(self, offset=(0.0, 0.0, 0.0), n_obs_steps=2, n_action_steps=4, turn_deg=0.0):
+    def __init__(self, offset=(0.0, 0.0, 0.0), n_obs_steps=2, n_action_steps=4, turn_deg=0.0, closed_chunks=0):
         self.config = SimpleNamespace(n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
         self.offset = torch.tensor(offset)
         c, s = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
         self.turn = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # about the tool's z (J6's axis)
         self.resets = 0
+        self.closed_chunks, self.chunks = closed_chunks, 0
 
     def eval(self):
         return self
@@ -37,7 +39,9 @@ class PoseStandIn:
     def predict_action(self, obs):
         p = obs["robot0_eef_pos"][0, -1].float() + self.offset
         R = quat_xyzw_to_matrix(obs["robot0_eef_quat"][0, -1].float()) @ self.turn
-        a = torch.cat([p, R[:, 0], R[:, 1], torch.tensor([FINGER_OPEN])])
+        self.chunks += 1
+        fingers = FINGER_SQUEEZE if self.chunks <= self.closed_chunks else FINGER_OPEN
+        a = torch.cat([p, R[:, 0], R[:, 1], torch.tensor([fingers])])
         return {"action": a.expand(1, self.config.n_action_steps, 10).clone(), "timing": {"total_ms": 0.0}}
 
 
@@ -131,6 +135,12 @@ def test_evaluate_records_ik_failures_held_steps_and_stages(tmp_path):
     for key in ("success_rate", "mean_episode_length", "latency_ms_per_chunk", "episodes_detail"):
         assert key in still
     assert still["mean_episode_length"] == steps and still["latency_ms_per_chunk"] == 0.0
+    assert r["release_distance_mm"] == []  # the fingers were never closed
+
+    # closed for two chunks, then opened at the start of the third, 1 cm from where the arm is then: one release
+    (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), closed_chunks=2), "StackBlocks-v1", 1, None, record=0,
+                    max_steps=steps + 4)["episodes_detail"]
+    assert r["release_distance_mm"] == [10.0]
 
 
 def test_evaluate_counts_misses_at_a_joint_limit():
