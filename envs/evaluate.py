@@ -28,6 +28,8 @@ from robots.piper import FINGER_OPEN, FINGER_SQUEEZE
 
 #: a gripper command above it opens the fingers, below it closes them
 GRIPPER_MID = (FINGER_OPEN + FINGER_SQUEEZE) / 2
+#: GripperChanges(settle_mm=...): the most steps a gripper change waits for the arm
+SETTLE_STEPS = 10
 
 
 def write_mp4(frames: list[np.ndarray], path: Path, fps: int = 10) -> None:
@@ -50,9 +52,13 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> list[float]:
 
 
 def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = None, record_below: int = 0,
-                 tilt_deg: float = 0.0, first_seed: int = 0) -> tuple[list[dict], list[float]]:
+                 tilt_deg: float = 0.0, first_seed: int = 0,
+                 gripper_settle_mm: float | None = None) -> tuple[list[dict], list[float]]:
     """The episode loop: one episode per seed -> (per-episode results, per-chunk latencies). Episodes from
-    seeds below ``record_below`` are written to ``out_dir`` as episode_{seed - first_seed:03d}.mp4."""
+    seeds below ``record_below`` are written to ``out_dir`` as episode_{seed - first_seed:03d}.mp4.
+
+    ``gripper_settle_mm``: :class:`GripperChanges`' ``settle_mm``.
+    """
     seeds = list(seeds)
     record = out_dir is not None and any(s < record_below for s in seeds)
     env = gym.make(env_id, tilt_deg=tilt_deg, render_mode="rgb_array" if record else None)
@@ -72,7 +78,7 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
             stage = 0
             chunk: list[torch.Tensor] = []
             frames, success, steps = [], False, 0
-            closed, release_mm = False, []
+            gripper = GripperChanges(gripper_settle_mm)
             while steps < limit:
                 now = to_policy_obs(obs)
                 history.push(now)
@@ -80,12 +86,9 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
                     out = policy.predict_action(history.stacked())
                     latencies.append(out["timing"]["total_ms"])
                     chunk = list(out["action"].unbind(1))
-                action = chunk.pop(0)[0].cpu().numpy()
-                opens = bool(action[9] > GRIPPER_MID)
-                if closed and opens:  # a release: how far the arm still is from the pose it is to release at
-                    gap = action[:3] - now["robot0_eef_pos"][0].numpy()
-                    release_mm.append(round(1000 * float(np.linalg.norm(gap)), 1))
-                closed = not opens
+                action, used = gripper.filter(chunk[0][0].cpu().numpy(), now["robot0_eef_pos"][0].numpy())
+                if used:
+                    chunk.pop(0)
                 obs, _, terminated, truncated, info = env.step(action)
                 steps += 1
                 if stages:
@@ -105,10 +108,43 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
                             "steps_at_joint_limit": len(twin.ik_at_limit),
                             "joints_at_limit": joint_counts(twin.ik_at_limit),
                             "stage": stages[stage] if stages else None, "final": final_state(twin),
-                            "release_distance_mm": release_mm})
+                            "release_distance_mm": gripper.release_mm, "steps_settling": gripper.steps_settling})
     finally:
         env.close()
     return results, latencies
+
+
+class GripperChanges:
+    """One episode's changes of the gripper command (open <-> closed), step by step: records how far the commanded
+    TCP position is from the measured one at each release (``release_mm``: the arm trails its commands while it
+    moves, so a release commanded before the arm has arrived shows here), and with ``settle_mm`` holds a change
+    back until the arm is within that distance of its pose: meanwhile the pose is sent with the previous gripper
+    command, for at most SETTLE_STEPS steps (``steps_settling`` counts them; the scripted experts likewise wait
+    for the arm before they grasp or release)."""
+
+    def __init__(self, settle_mm: float | None = None):
+        if settle_mm is not None and not settle_mm >= 0:  # NaN too
+            raise ValueError(f"gripper_settle_mm {settle_mm}: must be a distance >= 0 (mm)")
+        self.settle_mm = settle_mm
+        self.closed: bool | None = None  # the last executed command's; None before the first
+        self.previous, self.waited = 0.0, 0
+        self.release_mm: list[float] = []
+        self.steps_settling = 0
+
+    def filter(self, action: np.ndarray, tcp: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The chunk's next action (10,) and the measured TCP position (3,) -> (the action to send now, whether it
+        was the chunk's: False while a change waits)."""
+        opens = bool(action[9] > GRIPPER_MID)
+        gap_mm = 1000 * float(np.linalg.norm(action[:3] - tcp))
+        change = self.closed is not None and opens == self.closed
+        if change and self.settle_mm is not None and gap_mm > self.settle_mm and self.waited < SETTLE_STEPS:
+            self.waited += 1
+            self.steps_settling += 1
+            return np.concatenate([action[:9], [self.previous]]).astype(action.dtype), False
+        if change and opens:
+            self.release_mm.append(round(gap_mm, 1))
+        self.closed, self.previous, self.waited = not opens, float(action[9]), 0
+        return action, True
 
 
 def final_state(twin) -> dict[str, float]:
@@ -137,7 +173,8 @@ def _worker(job: tuple) -> tuple[list[dict], list[float]]:
 def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = None, record: int = 1,
              tilt_deg: float = 0.0, seed: int = EVAL_SEED, max_steps: int | None = None, workers: int = 1,
              checkpoint: str | Path | None = None, device: str | torch.device = "cpu",
-             seeds: list[int] | None = None, execution: dict | None = None) -> dict:
+             seeds: list[int] | None = None, execution: dict | None = None,
+             gripper_settle_mm: float | None = None) -> dict:
     """The policy's chunks (``predict_action`` on the last ``n_obs_steps`` observations, ``n_action_steps``
     actions executed each) from seeds seed, seed + 1, ...; the latency is the median of what predict_action
     reports per chunk (its ``timing``). The first ``record`` episodes are written to ``out_dir`` as mp4.
@@ -148,6 +185,7 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
     explicit list of episode seeds instead of seed .. seed + episodes - 1 (videos: its first ``record``).
     ``execution``: E3FlowPolicy.set_execution's overrides (n_action_steps, num_inference_steps, noise_scale; None
     values ignored), applied to the policy (also a given one) before the first episode; the summary names them.
+    ``gripper_settle_mm``: :func:`run_episodes`' (named in the summary when given).
     """
     limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
     out_dir = Path(out_dir) if out_dir is not None else None
@@ -159,7 +197,7 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
         seeds, seed, episodes = sorted(seeds), min(seeds), len(seeds)
     recorded = seeds[record - 1] + 1 if record else seed
     common = dict(env_id=env_id, limit=limit, out_dir=out_dir, record_below=recorded, tilt_deg=tilt_deg,
-                  first_seed=seed)
+                  first_seed=seed, gripper_settle_mm=gripper_settle_mm)
     workers = max(1, min(int(workers), episodes))
     execution = {k: v for k, v in (execution or {}).items() if v is not None}
     if workers > 1:
@@ -183,8 +221,9 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
             policy.set_execution(**execution)
         results, latencies = run_episodes(policy, seeds=seeds, **common)
     summary = summarise(results, latencies, getattr(REGISTERED_ENVS[env_id].cls, "STAGES", None))
+    settle = {} if gripper_settle_mm is None else {"gripper_settle_mm": gripper_settle_mm}
     summary = {"env_id": env_id, "episodes": episodes, "tilt_deg": tilt_deg, "workers": workers, **execution,
-               **summary}
+               **settle, **summary}
     if out_dir is not None:
         (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -12,7 +12,7 @@ import torch
 from mani_skill.utils.structs.pose import Pose
 
 from contract.rotations import quat_xyzw_to_matrix
-from envs.evaluate import EVAL_SEED, evaluate, wilson_interval
+from envs.evaluate import EVAL_SEED, SETTLE_STEPS, GripperChanges, evaluate, wilson_interval
 from envs.seeds import COLLECT_SEED, VALID_SEED, check_disjoint
 from robots.piper import FINGER_OPEN, FINGER_SQUEEZE
 
@@ -140,7 +140,22 @@ def test_evaluate_records_ik_failures_held_steps_and_stages(tmp_path):
     # closed for two chunks, then opened at the start of the third, 1 cm from where the arm is then: one release
     (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), closed_chunks=2), "StackBlocks-v1", 1, None, record=0,
                     max_steps=steps + 4)["episodes_detail"]
-    assert r["release_distance_mm"] == [10.0]
+    assert r["release_distance_mm"] == [10.0] and r["steps_settling"] == 0
+
+    # the same with the release waiting for the arm: it opens once the TCP is within 3 mm of the pose (the pose is
+    # 1 cm above where the arm was, so it waits a step or more); within 0 mm never holds: it waits its 10 steps
+    (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), closed_chunks=2), "StackBlocks-v1", 1, None, record=0,
+                    max_steps=steps + 4 + SETTLE_STEPS, gripper_settle_mm=3.0)["episodes_detail"]
+    assert 1 <= r["steps_settling"] < SETTLE_STEPS and len(r["release_distance_mm"]) == 1
+    assert r["release_distance_mm"][0] <= 3.0
+    waited = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), closed_chunks=2), "StackBlocks-v1", 1, None, record=0,
+                      max_steps=steps + 4 + SETTLE_STEPS, gripper_settle_mm=0.0)
+    (r,) = waited["episodes_detail"]
+    assert r["steps_settling"] == SETTLE_STEPS and waited["gripper_settle_mm"] == 0.0
+    assert len(r["release_distance_mm"]) == 1 and r["release_distance_mm"][0] < 10.0
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match=f"gripper_settle_mm {bad}: must be a distance >= 0"):
+            GripperChanges(bad)
 
 
 def test_evaluate_counts_misses_at_a_joint_limit():
