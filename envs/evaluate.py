@@ -28,7 +28,7 @@ from robots.piper import FINGER_OPEN, FINGER_SQUEEZE
 
 #: a gripper command above it opens the fingers, below it closes them
 GRIPPER_MID = (FINGER_OPEN + FINGER_SQUEEZE) / 2
-#: GripperChanges(settle_mm=...): the most steps a gripper change waits for the arm
+#: GripperChanges(settle_mm=...): the most steps a release waits for the arm
 SETTLE_STEPS = 10
 
 
@@ -53,11 +53,11 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> list[float]:
 
 def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = None, record_below: int = 0,
                  tilt_deg: float = 0.0, first_seed: int = 0,
-                 gripper_settle_mm: float | None = None) -> tuple[list[dict], list[float]]:
+                 release_settle_mm: float | None = None) -> tuple[list[dict], list[float]]:
     """The episode loop: one episode per seed -> (per-episode results, per-chunk latencies). Episodes from
     seeds below ``record_below`` are written to ``out_dir`` as episode_{seed - first_seed:03d}.mp4.
 
-    ``gripper_settle_mm``: :class:`GripperChanges`' ``settle_mm``.
+    ``release_settle_mm``: :class:`GripperChanges`' ``settle_mm``.
     """
     seeds = list(seeds)
     record = out_dir is not None and any(s < record_below for s in seeds)
@@ -78,7 +78,7 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
             stage = 0
             chunk: list[torch.Tensor] = []
             frames, success, steps = [], False, 0
-            gripper = GripperChanges(gripper_settle_mm)
+            gripper = GripperChanges(release_settle_mm)
             while steps < limit:
                 now = to_policy_obs(obs)
                 history.push(now)
@@ -117,14 +117,15 @@ def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = 
 class GripperChanges:
     """One episode's changes of the gripper command (open <-> closed), step by step: records how far the commanded
     TCP position is from the measured one at each release (``release_mm``: the arm trails its commands while it
-    moves, so a release commanded before the arm has arrived shows here), and with ``settle_mm`` holds a change
-    back until the arm is within that distance of its pose: meanwhile the pose is sent with the previous gripper
-    command, for at most SETTLE_STEPS steps (``steps_settling`` counts them; the scripted experts likewise wait
-    for the arm before they grasp or release)."""
+    moves, so a release commanded before the arm has arrived shows here), and with ``settle_mm`` holds a release
+    back until the arm is within that distance of its pose: meanwhile the pose is sent with the fingers still
+    closed, for at most SETTLE_STEPS steps (``steps_settling`` counts them; the StackBlocks expert's releases come
+    11.5 mm from its pose, median of its demos). Grasps are not held back: the expert closes a median 18 mm from
+    a grasp pose that the fingers on the object keep the arm from reaching."""
 
     def __init__(self, settle_mm: float | None = None):
         if settle_mm is not None and not settle_mm >= 0:  # NaN too
-            raise ValueError(f"gripper_settle_mm {settle_mm}: must be a distance >= 0 (mm)")
+            raise ValueError(f"release_settle_mm {settle_mm}: must be a distance >= 0 (mm)")
         self.settle_mm = settle_mm
         self.closed: bool | None = None  # the last executed command's; None before the first
         self.previous, self.waited = 0.0, 0
@@ -137,7 +138,7 @@ class GripperChanges:
         opens = bool(action[9] > GRIPPER_MID)
         gap_mm = 1000 * float(np.linalg.norm(action[:3] - tcp))
         change = self.closed is not None and opens == self.closed
-        if change and self.settle_mm is not None and gap_mm > self.settle_mm and self.waited < SETTLE_STEPS:
+        if change and opens and self.settle_mm is not None and gap_mm > self.settle_mm and self.waited < SETTLE_STEPS:
             self.waited += 1
             self.steps_settling += 1
             return np.concatenate([action[:9], [self.previous]]).astype(action.dtype), False
@@ -174,7 +175,7 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
              tilt_deg: float = 0.0, seed: int = EVAL_SEED, max_steps: int | None = None, workers: int = 1,
              checkpoint: str | Path | None = None, device: str | torch.device = "cpu",
              seeds: list[int] | None = None, execution: dict | None = None,
-             gripper_settle_mm: float | None = None) -> dict:
+             release_settle_mm: float | None = None) -> dict:
     """The policy's chunks (``predict_action`` on the last ``n_obs_steps`` observations, ``n_action_steps``
     actions executed each) from seeds seed, seed + 1, ...; the latency is the median of what predict_action
     reports per chunk (its ``timing``). The first ``record`` episodes are written to ``out_dir`` as mp4.
@@ -185,7 +186,7 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
     explicit list of episode seeds instead of seed .. seed + episodes - 1 (videos: its first ``record``).
     ``execution``: E3FlowPolicy.set_execution's overrides (n_action_steps, num_inference_steps, noise_scale; None
     values ignored), applied to the policy (also a given one) before the first episode; the summary names them.
-    ``gripper_settle_mm``: :func:`run_episodes`' (named in the summary when given).
+    ``release_settle_mm``: :func:`run_episodes`' (named in the summary when given).
     """
     limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
     out_dir = Path(out_dir) if out_dir is not None else None
@@ -197,7 +198,7 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
         seeds, seed, episodes = sorted(seeds), min(seeds), len(seeds)
     recorded = seeds[record - 1] + 1 if record else seed
     common = dict(env_id=env_id, limit=limit, out_dir=out_dir, record_below=recorded, tilt_deg=tilt_deg,
-                  first_seed=seed, gripper_settle_mm=gripper_settle_mm)
+                  first_seed=seed, release_settle_mm=release_settle_mm)
     workers = max(1, min(int(workers), episodes))
     execution = {k: v for k, v in (execution or {}).items() if v is not None}
     if workers > 1:
@@ -221,7 +222,7 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
             policy.set_execution(**execution)
         results, latencies = run_episodes(policy, seeds=seeds, **common)
     summary = summarise(results, latencies, getattr(REGISTERED_ENVS[env_id].cls, "STAGES", None))
-    settle = {} if gripper_settle_mm is None else {"gripper_settle_mm": gripper_settle_mm}
+    settle = {} if release_settle_mm is None else {"release_settle_mm": release_settle_mm}
     summary = {"env_id": env_id, "episodes": episodes, "tilt_deg": tilt_deg, "workers": workers, **execution,
                **settle, **summary}
     if out_dir is not None:

@@ -17,18 +17,21 @@ from envs.seeds import COLLECT_SEED, VALID_SEED, check_disjoint
 from robots.piper import FINGER_OPEN, FINGER_SQUEEZE
 
 
-class PoseStandIn:
-    """A cheap policy: every action is the TCP pose of the last observation (``offset`` m added), fingers open
-    (closed in the first ``closed_chunks`` chunks). An offset of a metre or more is out of the arm's reach: every
-    such pose fails its IK and is held."""
+RELEASE = (FINGER_SQUEEZE, FINGER_SQUEEZE, FINGER_OPEN)  # closed for two chunks, then open
 
-    def __init__(self, offset=(0.0, 0.0, 0.0), n_obs_steps=2, n_action_steps=4, turn_deg=0.0, closed_chunks=0):
+
+class PoseStandIn:
+    """A cheap policy: every action is the TCP pose of the last observation (``offset`` m added), the fingers at
+    ``fingers[i]`` in chunk i (the last one from then on). An offset of a metre or more is out of the arm's reach:
+    every such pose fails its IK and is held."""
+
+    def __init__(self, offset=(0.0, 0.0, 0.0), n_obs_steps=2, n_action_steps=4, turn_deg=0.0, fingers=(FINGER_OPEN,)):
         self.config = SimpleNamespace(n_obs_steps=n_obs_steps, n_action_steps=n_action_steps)
         self.offset = torch.tensor(offset)
         c, s = math.cos(math.radians(turn_deg)), math.sin(math.radians(turn_deg))
         self.turn = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # about the tool's z (J6's axis)
         self.resets = 0
-        self.closed_chunks, self.chunks = closed_chunks, 0
+        self.fingers, self.chunks = fingers, 0
 
     def eval(self):
         return self
@@ -39,8 +42,8 @@ class PoseStandIn:
     def predict_action(self, obs):
         p = obs["robot0_eef_pos"][0, -1].float() + self.offset
         R = quat_xyzw_to_matrix(obs["robot0_eef_quat"][0, -1].float()) @ self.turn
+        fingers = self.fingers[min(self.chunks, len(self.fingers) - 1)]
         self.chunks += 1
-        fingers = FINGER_SQUEEZE if self.chunks <= self.closed_chunks else FINGER_OPEN
         a = torch.cat([p, R[:, 0], R[:, 1], torch.tensor([fingers])])
         return {"action": a.expand(1, self.config.n_action_steps, 10).clone(), "timing": {"total_ms": 0.0}}
 
@@ -137,24 +140,31 @@ def test_evaluate_records_ik_failures_held_steps_and_stages(tmp_path):
     assert still["mean_episode_length"] == steps and still["latency_ms_per_chunk"] == 0.0
     assert r["release_distance_mm"] == []  # the fingers were never closed
 
+
+def test_releases_record_the_arms_distance_and_can_wait_for_it():
+    steps = 8
     # closed for two chunks, then opened at the start of the third, 1 cm from where the arm is then: one release
-    (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), closed_chunks=2), "StackBlocks-v1", 1, None, record=0,
+    (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), fingers=RELEASE), "StackBlocks-v1", 1, None, record=0,
                     max_steps=steps + 4)["episodes_detail"]
     assert r["release_distance_mm"] == [10.0] and r["steps_settling"] == 0
 
     # the same with the release waiting for the arm: it opens once the TCP is within 3 mm of the pose (the pose is
     # 1 cm above where the arm was, so it waits a step or more); within 0 mm never holds: it waits its 10 steps
-    (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), closed_chunks=2), "StackBlocks-v1", 1, None, record=0,
-                    max_steps=steps + 4 + SETTLE_STEPS, gripper_settle_mm=3.0)["episodes_detail"]
+    (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), fingers=RELEASE), "StackBlocks-v1", 1, None, record=0,
+                    max_steps=steps + 4 + SETTLE_STEPS, release_settle_mm=3.0)["episodes_detail"]
     assert 1 <= r["steps_settling"] < SETTLE_STEPS and len(r["release_distance_mm"]) == 1
     assert r["release_distance_mm"][0] <= 3.0
-    waited = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), closed_chunks=2), "StackBlocks-v1", 1, None, record=0,
-                      max_steps=steps + 4 + SETTLE_STEPS, gripper_settle_mm=0.0)
+    waited = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), fingers=RELEASE), "StackBlocks-v1", 1, None, record=0,
+                      max_steps=steps + 4 + SETTLE_STEPS, release_settle_mm=0.0)
     (r,) = waited["episodes_detail"]
-    assert r["steps_settling"] == SETTLE_STEPS and waited["gripper_settle_mm"] == 0.0
+    assert r["steps_settling"] == SETTLE_STEPS and waited["release_settle_mm"] == 0.0
     assert len(r["release_distance_mm"]) == 1 and r["release_distance_mm"][0] < 10.0
+    # grasps are not held back, even within 0 mm
+    (r,) = evaluate(PoseStandIn(offset=(0.0, 0.0, 0.01), fingers=(FINGER_OPEN, FINGER_SQUEEZE)), "StackBlocks-v1", 1,
+                    None, record=0, max_steps=steps, release_settle_mm=0.0)["episodes_detail"]
+    assert r["steps_settling"] == 0 and r["release_distance_mm"] == []
     for bad in (-1.0, float("nan")):
-        with pytest.raises(ValueError, match=f"gripper_settle_mm {bad}: must be a distance >= 0"):
+        with pytest.raises(ValueError, match=f"release_settle_mm {bad}: must be a distance >= 0"):
             GripperChanges(bad)
 
 
