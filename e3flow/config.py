@@ -32,6 +32,9 @@ class E3FlowConfig(DictConfig):
     noise_scale: float = 1.0
     """Scale of the initial sample x0 at inference (a temperature; training always draws N(0, I)): 1 samples the
     learnt distribution, below 1 nearer its central chunk, 0 is deterministic."""
+    n_samples: int = 1
+    """Chunks sampled per observation (each from its own initial noise) and averaged into the executed one: their
+    mean, where the sampled chunks spread about it (StackBlocks' places: 6-8 mm about a mean 9-12 mm off)."""
     prediction: str = "sample"
     """The network's output: 'sample' (the clean action chunk) for rectified flow and DDPM/DDIM, or rectified
     flow's 'velocity', or DDPM/DDIM's 'epsilon' (the noise; unstable with this schedule: generative.Diffusion).
@@ -69,6 +72,8 @@ class E3FlowConfig(DictConfig):
             raise ValueError(f"E3FlowConfig.image_crop must be None or >= 8 pixels, got {self.image_crop}")
         if not 0.0 <= self.noise_scale <= 1.0:
             raise ValueError(f"E3FlowConfig.noise_scale must be in [0, 1], got {self.noise_scale}")
+        if self.n_samples < 1:
+            raise ValueError(f"E3FlowConfig.n_samples must be >= 1, got {self.n_samples}")
         if self.num_inference_steps is not None and self.num_inference_steps < 1:
             raise ValueError("E3FlowConfig.num_inference_steps must be >= 1")
         if self.method in ("ddpm", "ddim") and self.steps > self.num_train_timesteps:

@@ -200,8 +200,9 @@ class E3FlowPolicy(nn.Module):
                        step_noise: torch.Tensor | None = None) -> dict:
         """obs: str -> (B, To, *) -> {"action": (B, n_action_steps, 10), "action_pred": (B, horizon, 10), "timing"}.
 
-        ``noise`` is the initial sample x0 (B, horizon, 10) in the normalised, gripper-centred action space;
-        ``step_noise`` (B, steps, horizon, 10) fixes DDPM's per-step noise. The observation is encoded once.
+        ``noise`` is the initial sample x0 (B, horizon, 10) in the normalised, gripper-centred action space, or
+        (B, n_samples, horizon, 10) when the config averages n_samples > 1 chunks; ``step_noise`` (B, steps,
+        horizon, 10) fixes DDPM's per-step noise (n_samples 1). The observation is encoded once.
         """
         validate_observation(obs, self.config, self.network.image is not None)
         caller_device = obs["robot0_eef_pos"].device
@@ -209,13 +210,22 @@ class E3FlowPolicy(nn.Module):
         t0 = time.perf_counter()
         cond, center = self._encode(obs)
         t1 = time.perf_counter()
-        B, T = center.shape[0], self.config.horizon
+        B, T, K = center.shape[0], self.config.horizon, self.config.n_samples
+        shape = (B, T, ACTION_DIM) if K == 1 else (B, K, T, ACTION_DIM)
         if noise is None:
-            noise = self.config.noise_scale * torch.randn(B, T, ACTION_DIM, device=center.device, dtype=center.dtype)
-        elif noise.shape != (B, T, ACTION_DIM):
-            raise ValueError(f"noise must be (B, horizon, 10) = {(B, T, ACTION_DIM)}, got {tuple(noise.shape)}")
-        x = self.method.sample(self._model(cond), noise, step_noise)
-        pred = self.normalizer.unnormalize_action(x, center)
+            noise = self.config.noise_scale * torch.randn(shape, device=center.device, dtype=center.dtype)
+        elif noise.shape != shape:
+            raise ValueError(f"noise must be {'(B, horizon, 10)' if K == 1 else '(B, n_samples, horizon, 10)'} = "
+                             f"{shape}, got {tuple(noise.shape)}")
+        if K > 1 and step_noise is not None:
+            raise ValueError("step_noise fixes one chunk's DDPM noise: it needs n_samples = 1")
+        # K samples per observation: the condition is encoded once and repeated, the chunks averaged after
+        # unnormalising (positions in metres, the 6-D rotation's columns, the finger opening)
+        x = self.method.sample(self._model(cond.repeat_interleave(K, 0)), noise.reshape(B * K, T, ACTION_DIM), step_noise)
+        pred = self.normalizer.unnormalize_action(x, center.repeat_interleave(K, 0))
+        if K > 1:
+            pred = pred.view(B, K, T, ACTION_DIM).mean(1)
+            pred = torch.cat([pred[..., :3], gram_schmidt(pred[..., 3:9]), pred[..., 9:]], -1)  # a rotation again
         self._check_finite(pred)
         start = self.config.n_obs_steps - 1
         t2 = time.perf_counter()
@@ -236,10 +246,12 @@ class E3FlowPolicy(nn.Module):
         raise ValueError(f"predict_action: the predicted {', '.join(parts)} is NaN or inf ({cause})")
 
     def set_execution(self, n_action_steps: int | None = None, num_inference_steps: int | None = None,
-                      noise_scale: float | None = None) -> None:
+                      noise_scale: float | None = None, n_samples: int | None = None) -> None:
         """Change how the trained policy is executed, not what it learnt: the executed steps per chunk, the
-        sampling steps and the initial noise's scale (None keeps the config's). Validated like the config."""
-        given = dict(n_action_steps=n_action_steps, num_inference_steps=num_inference_steps, noise_scale=noise_scale)
+        sampling steps, the initial noise's scale and the chunks averaged per observation (None keeps the
+        config's). Validated like the config."""
+        given = dict(n_action_steps=n_action_steps, num_inference_steps=num_inference_steps, noise_scale=noise_scale,
+                     n_samples=n_samples)
         changes = {k: v for k, v in given.items() if v is not None}
         if changes:
             self.config = dataclasses.replace(self.config, **changes)

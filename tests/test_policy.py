@@ -10,6 +10,7 @@ from e3flow import E3FlowConfig, E3FlowPolicy
 from e3flow.config import METHODS
 from e3flow.model.network import NetworkConfig
 from contract.rotations import matrix_to_quat_xyzw, quat_xyzw_to_matrix
+from contract.actions import action_to_matrix
 
 TINY = dict(encoder_channels=(4, 8, 8, 8, 8), encoder_points=(48, 24, 12, 8, 4), visual_dim=8, knn_k=6,
             radial_basis=8, image_width=4, image_dim=8, unet_down_dims=(8, 12, 16), time_dim=8)
@@ -274,3 +275,23 @@ def test_set_execution_changes_how_the_policy_runs_not_what_it_learnt():
     with pytest.raises(ValueError, match="noise_scale"):
         policy.set_execution(noise_scale=-0.5)
 
+
+
+def test_n_samples_executes_the_mean_of_chunks_sampled_from_their_own_noises():
+    policy = randomise(tiny_policy())
+    obs, K = observation(), 3
+    noise = torch.randn(2, K, policy.config.horizon, 10, generator=torch.Generator().manual_seed(4))
+    singles = torch.stack([policy.predict_action(obs, noise=noise[:, k])["action_pred"] for k in range(K)], 1)
+    assert (singles[..., :3].std(1) > 1e-4).any()  # the samples differ, so their mean is not any one of them
+    policy.set_execution(n_samples=K)
+    pred = policy.predict_action(obs, noise=noise)["action_pred"]
+    mean = singles.mean(1)
+    torch.testing.assert_close(pred[..., :3], mean[..., :3], rtol=0, atol=1e-5)
+    torch.testing.assert_close(pred[..., 9], mean[..., 9], rtol=0, atol=1e-5)
+    R = action_to_matrix(pred)[..., :3, :3].float()  # the averaged rotation columns made a rotation again
+    torch.testing.assert_close(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), rtol=0, atol=1e-5)
+    torch.testing.assert_close(pred[..., 3:6], torch.nn.functional.normalize(mean[..., 3:6], dim=-1), rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="n_samples"):
+        policy.predict_action(obs, noise=noise[:, 0])  # one chunk's noise for three samples
+    with pytest.raises(ValueError, match="n_samples"):
+        policy.set_execution(n_samples=0)
