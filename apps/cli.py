@@ -135,9 +135,9 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
                    help="sampling steps per chunk (default: the checkpoint's config, e.g. RF 10)")
     p.add_argument("--noise-scale", type=float, default=None,
                    help="scale of the initial noise, 0-1 (a temperature; default: the checkpoint's config, 1)")
-    p.add_argument("--samples", type=int, default=None,
+    p.add_argument("--n-samples", type=int, default=None,
                    help="chunks sampled per observation and averaged into the executed one (default: the checkpoint's "
-                        "config, 1)")
+                        "config: 8 for runs trained since 2026-12-23, 1 before)")
     p.add_argument("--release-settle-mm", type=float, default=None,
                    help="a release (the gripper command turning to open) waits (its pose sent, the fingers closed, "
                         "at most 10 steps) until the measured TCP is within this many mm of it (default: no wait)")
@@ -150,8 +150,8 @@ def _eval_arguments(p: argparse.ArgumentParser) -> None:
 def _eval(args: argparse.Namespace) -> int:
     if args.release_settle_mm is not None and not args.release_settle_mm >= 0:  # NaN too
         raise UserError(f"--release-settle-mm {args.release_settle_mm}: must be a distance >= 0 (mm)")
-    if args.samples is not None and args.samples < 1:
-        raise UserError(f"--samples {args.samples}: must be at least 1")
+    if args.n_samples is not None and args.n_samples < 1:
+        raise UserError(f"--n-samples {args.n_samples}: must be at least 1")
     run = Path(args.checkpoint)
     folder = checkpoint_folder(run)
     task = args.task
@@ -168,7 +168,7 @@ def _eval(args: argparse.Namespace) -> int:
                        max_steps=args.max_steps, workers=args.workers, checkpoint=folder,
                        device=resolve_device(args.device), seeds=seeds,
                        execution=dict(n_action_steps=args.n_action_steps, num_inference_steps=args.inference_steps,
-                                      noise_scale=args.noise_scale, n_samples=args.samples),
+                                      noise_scale=args.noise_scale, n_samples=args.n_samples),
                        release_settle_mm=args.release_settle_mm)
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes_detail"}, indent=2))
     return 0

@@ -61,7 +61,7 @@ CHOICES = {"preset": sorted(PRESETS), "architecture": ARCHITECTURES, "method": M
 #: ``max_steps`` and ``max_minutes`` are the schedule's length too (lr_factor): a resume that changes them bends the
 #: rest of the schedule (the steps taken keep theirs).
 RESUMABLE = ("out", "max_steps", "max_minutes", "checkpoint_every", "eval_every", "eval_episodes", "valid_every",
-             "valid_windows", "device", "precision", "num_workers", "in_memory")
+             "valid_windows", "device", "precision", "num_workers", "in_memory", "n_samples")
 
 
 @dataclass
@@ -91,6 +91,10 @@ class TrainConfig(DictConfig):
     n_obs_steps: int = 2
     """Observation steps To the policy reads (E3FlowConfig.n_obs_steps): the point encoder's cost is per step, so
     To = 1 trains ~1.6x faster on a CPU (docs/training.md)."""
+    n_samples: int = 8
+    """Chunks the trained policy samples per observation and averages into the executed one
+    (E3FlowConfig.n_samples, saved in its config; how it runs, not what it learns): on StackBlocks 8 made 44/50
+    of one checkpoint's episodes succeed against 29/50 with 1 (docs/results.md)."""
     n_demos: int | None = None
     """A seeded subset of the training demos (None: all)."""
     epochs: int = 100
@@ -149,7 +153,7 @@ class TrainConfig(DictConfig):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"TrainConfig.{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         bounds = {"epochs": 1, "batch_size": 1, "checkpoint_every": 1, "eval_episodes": 1, "n_demos": 1,
-                  "max_steps": 1, "n_obs_steps": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0, "valid_every": 0,
+                  "max_steps": 1, "n_obs_steps": 1, "n_samples": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0, "valid_every": 0,
                   "valid_windows": 1}  # None: not set
         for name, low in bounds.items():
             if getattr(self, name) is not None and getattr(self, name) < low:
@@ -356,7 +360,7 @@ class Trainer:
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
         policy_cfg = E3FlowConfig.preset(cfg.preset, architecture=cfg.architecture, method=cfg.method, fusion=cfg.fusion,
-                                         n_obs_steps=cfg.n_obs_steps,
+                                         n_obs_steps=cfg.n_obs_steps, n_samples=cfg.n_samples,
                                          network=cfg.network_overrides())
         self.windows = dict(horizon=policy_cfg.horizon, n_obs_steps=policy_cfg.n_obs_steps)  # the datasets' windows
         # the datasets load and serve the head camera's image only for a policy that reads it (DP)
@@ -476,10 +480,12 @@ class Trainer:
         return self._fixed_batch([held_out[int(i)] for i in pick])
 
     def _fixed_batch(self, samples: list[dict]) -> tuple[dict, torch.Tensor]:
-        """Dataset samples -> one batch and its initial noise (B, horizon, 10), fixed by the run's seed."""
+        """Dataset samples -> one batch and its initial noise (B, horizon, 10), or (B, n_samples, horizon, 10) for a
+        policy that averages n_samples chunks, fixed by the run's seed."""
         batch = {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
         seeded = torch.Generator().manual_seed(self.cfg.seed)
-        noise = torch.randn(len(samples), *batch["action"].shape[1:], generator=seeded)
+        K = self.policy.config.n_samples
+        noise = torch.randn(len(samples), *([K] if K > 1 else []), *batch["action"].shape[1:], generator=seeded)
         return batch, noise
 
     def _event_batches(self, n_action_steps: int) -> dict[str, tuple[dict, torch.Tensor, torch.Tensor]]:

@@ -113,10 +113,12 @@ def test_cli_refuses_zero_counts_before_work(tmp_path, capsys):
     assert not (tmp_path / "run").exists()
 
 
-def test_eval_refuses_a_negative_release_settle_distance(tmp_path, capsys):
+def test_eval_refuses_a_negative_release_settle_distance_and_no_samples(tmp_path, capsys):
     for value in ("-1", "nan"):
         err = one_line_error(capsys, ["eval", "--checkpoint", str(tmp_path / "run"), "--release-settle-mm", value])
         assert f"--release-settle-mm {float(value)}: must be a distance >= 0 (mm)" in err
+    err = one_line_error(capsys, ["eval", "--checkpoint", str(tmp_path / "run"), "--n-samples", "0"])
+    assert "--n-samples 0: must be at least 1" in err
 
 
 def test_train_options_come_from_the_train_config_fields():

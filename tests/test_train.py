@@ -415,17 +415,23 @@ def test_best_checkpoint_is_the_callbacks_best_success_later_on_a_tie(tmp_path):
     assert not any("valid_pos_mm" in r for r in lines)  # valid_every 0: none
 
 
-def test_one_observation_step_reaches_the_policy_and_the_windows(tmp_path):
+def test_one_observation_step_and_the_averaged_samples_reach_the_policy_and_the_windows(tmp_path):
     torch.set_num_threads(1)
     data = make_file(tmp_path / "d.hdf5")
     trainer = Trainer(TrainConfig(data=str(data), out=str(tmp_path / "run"), batch_size=4, fusion="none",
-                                  augment=False, n_obs_steps=1, max_steps=1))
-    assert trainer.policy.config.n_obs_steps == 1
+                                  augment=False, n_obs_steps=1, max_steps=1, n_samples=3))
+    assert trainer.policy.config.n_obs_steps == 1 and trainer.policy.config.n_samples == 3
+    assert trainer.valid_batch[1].shape[1] == 3  # the held-out windows' noise: one per averaged sample
     sample = trainer.train_set[0]
     assert sample["point_cloud"].shape[0] == 1 and sample["action"].shape[0] == trainer.policy.config.horizon
     trainer.train()
     saved = json.loads((tmp_path / "run" / "checkpoints" / "last" / "config.json").read_text())
-    assert saved["n_obs_steps"] == 1
+    assert saved["n_obs_steps"] == 1 and saved["n_samples"] == 3
+    record = json.loads((tmp_path / "run" / "log.jsonl").read_text().splitlines()[-1])
+    assert math.isfinite(record["valid_pos_mm"])  # validation sampled the averaged chunks
+    assert TrainConfig().n_samples == 8  # what new runs execute
+    with pytest.raises(ValueError, match="n_samples"):
+        TrainConfig(n_samples=0)
 
 
 def test_training_seeds_are_the_runs_own_demos(tmp_path):
