@@ -23,7 +23,8 @@ from e3flow.train import TrainConfig, checkpoint_folder
 
 
 def event_errors(policy: E3FlowPolicy, demos: DemoDataset, samples: int, events: int) -> dict[str, list[dict]]:
-    """{"grasp": [...], "release": [...]}: per event, the errors (mm) of single samples, of their mean, and their spread."""
+    """{"grasp": [...], "release": [...]}: per event, the errors (mm) of single samples, of their mean (the bias),
+    and the samples' spread about their mean."""
     start = policy.config.n_obs_steps - 1
     out = {"grasp": [], "release": []}
     for index, at in demos.event_windows(lead=max(1, policy.config.n_action_steps // 2))[:events]:

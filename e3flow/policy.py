@@ -221,7 +221,8 @@ class E3FlowPolicy(nn.Module):
             raise ValueError("step_noise fixes one chunk's DDPM noise: it needs n_samples = 1")
         # K samples per observation: the condition is encoded once and repeated, the chunks averaged after
         # unnormalising (positions in metres, the 6-D rotation's columns, the finger opening)
-        x = self.method.sample(self._model(cond.repeat_interleave(K, 0)), noise.reshape(B * K, T, ACTION_DIM), step_noise)
+        x = self.method.sample(self._model(cond.repeat_interleave(K, 0)), noise.reshape(B * K, T, ACTION_DIM),
+                               step_noise)
         pred = self.normalizer.unnormalize_action(x, center.repeat_interleave(K, 0))
         if K > 1:
             pred = pred.view(B, K, T, ACTION_DIM).mean(1)

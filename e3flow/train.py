@@ -153,8 +153,8 @@ class TrainConfig(DictConfig):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"TrainConfig.{name} must be one of {list(allowed)}, got {getattr(self, name)!r}")
         bounds = {"epochs": 1, "batch_size": 1, "checkpoint_every": 1, "eval_episodes": 1, "n_demos": 1,
-                  "max_steps": 1, "n_obs_steps": 1, "n_samples": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0, "num_workers": 0, "valid_every": 0,
-                  "valid_windows": 1}  # None: not set
+                  "max_steps": 1, "n_obs_steps": 1, "n_samples": 1, "eval_every": 0, "warmup_steps": 0, "seed": 0,
+                  "num_workers": 0, "valid_every": 0, "valid_windows": 1}  # None: not set
         for name, low in bounds.items():
             if getattr(self, name) is not None and getattr(self, name) < low:
                 raise ValueError(f"TrainConfig.{name} must be >= {low}, got {getattr(self, name)!r}")

@@ -185,7 +185,8 @@ def evaluate(policy, env_id: str, episodes: int, out_dir: str | Path | None = No
     those of one process, in seed order. ``policy`` may be None when ``checkpoint`` is given. ``seeds``: an
     explicit list of episode seeds instead of seed .. seed + episodes - 1 (videos: its first ``record``).
     ``execution``: E3FlowPolicy.set_execution's overrides (n_action_steps, num_inference_steps, noise_scale,
-    n_samples; None values ignored), applied to the policy (also a given one) before the first episode; the summary names them.
+    n_samples; None values ignored), applied to the policy (also a given one) before the first episode; the summary
+    names them.
     ``release_settle_mm``: :func:`run_episodes`' (named in the summary when given).
     """
     limit = max_steps or REGISTERED_ENVS[env_id].max_episode_steps  # gym's spec does not carry ManiSkill's limit
