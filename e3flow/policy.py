@@ -219,12 +219,10 @@ class E3FlowPolicy(nn.Module):
                              f"{shape}, got {tuple(noise.shape)}")
         if K > 1 and step_noise is not None:
             raise ValueError("step_noise fixes one chunk's DDPM noise: it needs n_samples = 1")
-        # K samples per observation: the condition is encoded once and repeated, the chunks averaged after
-        # unnormalising (positions in metres, the 6-D rotation's columns, the finger opening)
-        x = self.method.sample(self._model(cond.repeat_interleave(K, 0)), noise.reshape(B * K, T, ACTION_DIM),
-                               step_noise)
-        pred = self.normalizer.unnormalize_action(x, center.repeat_interleave(K, 0))
-        if K > 1:
+        if K > 1:  # K samples per observation: the condition is encoded once and repeated
+            cond, center, noise = cond.repeat_interleave(K, 0), center.repeat_interleave(K, 0), noise.flatten(0, 1)
+        pred = self.normalizer.unnormalize_action(self.method.sample(self._model(cond), noise, step_noise), center)
+        if K > 1:  # averaged after unnormalising: positions in metres, the rotation's columns, the finger opening
             pred = pred.view(B, K, T, ACTION_DIM).mean(1)
             pred = torch.cat([pred[..., :3], gram_schmidt(pred[..., 3:9]), pred[..., 9:]], -1)  # a rotation again
         self._check_finite(pred)
