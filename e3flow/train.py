@@ -6,7 +6,7 @@ Run folder: ``train_config.json`` (the resolved run settings), ``log.jsonl`` (on
 ``tensorboard/`` (TensorBoard event files: per-step loss, grad norm, lr; per-epoch records),
 ``checkpoints/last/`` and ``checkpoints/best/`` (``config.json`` + ``model.safetensors`` of the EMA policy, which
 ``E3FlowPolicy.from_pretrained`` and ``e3flow eval`` load) and ``checkpoints/last/training_state.pt`` (optimizer,
-scheduler, raw weights, EMA, RNG states, step, epoch and the batch inside it; loaded with ``weights_only=True``).
+raw weights, EMA, RNG states, step, epoch and the batch inside it; loaded with ``weights_only=True``).
 An existing run resumes only with the settings it was started with (all but RESUMABLE); ``--new-run`` first moves
 it to ``OUT.old-N``.
 
@@ -195,7 +195,7 @@ def ema_decay_at(step: int, power: float = 2 / 3, max_decay: float = 0.9999, min
                  inv_gamma: float = 1.0) -> float:
     """Diffusion Policy's EMA warm-up (EMAModel.get_decay): the decay of the update after optimizer step ``step``
     (1, 2, ...), 1 - (1 + (step - 1) / inv_gamma)^-power clipped to [min_decay, max_decay]. The first update copies
-    the weights (decay 0); with power 2/3 the average spans ~5 steps at step 10, ~50 at 1,000 and ~460 at 10,000
+    the weights (decay 0); with power 2/3 the average spans ~5 steps at step 10, ~100 at 1,000 and ~460 at 10,000
     (1 / (1 - decay)), so a short run's EMA follows its weights and a long one's averages ever more steps; a fixed
     0.95 is a ~20-step average from the start to the end."""
     value = 1 - (1 + max(0, step - 1) / inv_gamma) ** -power
