@@ -103,9 +103,10 @@ PAPER_REFERENCE = {
 }
 
 BUDGET_NOTE = {
-    "minutes": "equal training minutes per cell: on this CPU the baselines' steps are 6-11x cheaper than E3Flow's "
-               "(docs/policy.md), so at equal minutes they take 6-11x more steps; equal minutes is the fair budget "
-               "on one machine",
+    "minutes": "equal training minutes per cell, minutes of training steps (the per-epoch validation and "
+               "checkpoints are not counted: a slow sampler costs no training time); on this CPU the baselines' "
+               "steps are 6-11x cheaper than E3Flow's (docs/policy.md), so at equal minutes they take 6-11x more "
+               "steps; equal minutes is the fair budget on one machine",
     "steps": "equal optimizer steps per cell, NOT equal compute: the baselines' steps are 6-11x cheaper than "
              "E3Flow's on this CPU (docs/policy.md), so they train in a fraction of its time",
 }

@@ -137,7 +137,9 @@ class TrainConfig(DictConfig):
     max_steps: int | None = None
     """Stop after this many optimizer steps (tests, smoke runs); None: run all epochs."""
     max_minutes: float | None = None
-    """Stop (with a checkpoint) once the run has trained this long in all, across resumes; None: no limit."""
+    """Stop (with a checkpoint) once the run has trained this long in all, across resumes; None: no limit. The
+    minutes are those of the training steps (batches, forward, backward, update): the epochs' ends (validation,
+    evaluation, checkpoint) are not counted, so methods of unequal sampling cost train equally long."""
     device: str = "auto"
     """Where the policy, EMA, optimizer state and batches live: 'auto' (cuda when present), 'cpu', 'cuda', 'cuda:N'."""
     precision: str = "fp32"
@@ -396,7 +398,7 @@ class Trainer:
         self.event_batches = self._event_batches(policy_cfg.n_action_steps) if validates else {}
         self.step, self.epoch, self.best = 0, 0, -1.0
         self.epoch_step = 0  # batches done in the current epoch: a run stopped inside an epoch resumes there
-        self.train_seconds = 0.0  # wall time spent training, over every call (the max_minutes budget)
+        self.train_seconds = 0.0  # wall time of the training steps, over every call (the max_minutes budget)
         self._resume()
         # the training step's module: the policy itself, or under torchrun the policy in DistributedDataParallel
         # (whole: its forward is the training step), which averages the gradients over the ranks; some parameters
@@ -612,6 +614,8 @@ class Trainer:
             if main:
                 self._end_of_epoch(record, finished, done, stopped)
             distributed.barrier()  # the others wait for rank 0's evaluation and checkpoint
+            # the budget counts the training steps: the epoch's end (validation, evaluation, checkpoint) is not in it
+            t_start, seconds_before = self.clock(), self.train_seconds
         bar.close()
         if main:
             self.tensorboard.close()
@@ -626,14 +630,19 @@ class Trainer:
         at the end; checkpoints/best by its success, a tie to the later), log, checkpoint (every checkpoint_every, at
         the end, and when stopped on request)."""
         cfg = self.cfg
+        record["train_seconds"] = round(self.train_seconds, 1)  # the budget's time so far
         if cfg.valid_every and (done or (finished and self.epoch % cfg.valid_every == 0)):
+            t0 = time.monotonic()
             if self.valid_batch is not None:
                 record.update(validation_errors(self.ema.model, *self.valid_batch))
                 record.update(image_effect(self.ema.model, *self.valid_batch))
             for prefix, (batch, noise, at) in self.event_batches.items():
                 record.update(validation_errors(self.ema.model, batch, noise, at, prefix))
+            record["valid_seconds"] = round(time.monotonic() - t0, 1)
         if cfg.eval_every and (done or (finished and self.epoch % cfg.eval_every == 0)):
+            t0 = time.monotonic()
             summary = self.evaluate(self.ema.model)
+            record["eval_seconds"] = round(time.monotonic() - t0, 1)
             record["eval_success"] = summary["success_rate"]
             if summary["success_rate"] >= self.best:
                 self.best = summary["success_rate"]

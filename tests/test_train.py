@@ -305,6 +305,37 @@ def test_time_budget_schedule_follows_the_training_time_and_continues_on_resume(
                                                         1e-3 * lr_factor(12, 2, time_fraction=72 / 72)], abs=1e-12)
 
 
+def test_time_budget_counts_the_training_steps_not_the_epoch_ends(tmp_path, monkeypatch):
+    """A validation that takes 1000 s (on a clock that ticks 1 s a reading, once per step) takes nothing from the
+    budget: a method whose sampling is slow trains as long as the others."""
+    torch.set_num_threads(1)
+    data = make_file(tmp_path / "d.hdf5")
+
+    class Clock:
+        t = 0.0
+
+        def __call__(self):
+            self.t += 1.0
+            return self.t
+
+    clock = Clock()
+    trainer = Trainer(TrainConfig(data=str(data), out=str(tmp_path / "run"), batch_size=8, epochs=10_000,
+                                  fusion="none", augment=False, checkpoint_every=100, max_minutes=0.5), clock=clock)
+    end_of_epoch = trainer._end_of_epoch
+
+    def slow_end_of_epoch(*args, **kwargs):
+        end_of_epoch(*args, **kwargs)
+        clock.t += 1000.0
+
+    monkeypatch.setattr(trainer, "_end_of_epoch", slow_end_of_epoch)
+    trainer.train()
+    assert trainer.steps_per_epoch < 10  # several slow epoch ends inside the 30 s budget
+    assert trainer.step == 31 and trainer.train_seconds == 31  # stops past 30 s of steps
+    lines = [json.loads(l) for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [l["train_seconds"] for l in lines] == [float(l["step"]) for l in lines]
+    assert all(l["valid_seconds"] >= 0 for l in lines)  # valid_every = 1: each epoch's validation, timed
+
+
 def test_ema_decay_follows_the_power_law_warmup(tmp_path):
     assert ema_decay_at(1) == 0.0  # the first update copies the weights
     assert ema_decay_at(11) == pytest.approx(1 - 11 ** (-2 / 3)) and ema_decay_at(1001) == pytest.approx(0.99, abs=1e-4)
