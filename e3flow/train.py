@@ -546,9 +546,8 @@ class Trainer:
 
     def _train(self, stop: StopRequests) -> dict:
         cfg = self.cfg
-        t_start, seconds_before = self.clock(), self.train_seconds
-        if cfg.max_minutes is not None and seconds_before > 60 * cfg.max_minutes:
-            print(f"the run has trained {seconds_before / 60:.1f} min of its {cfg.max_minutes} min budget: done")
+        if cfg.max_minutes is not None and self.train_seconds > 60 * cfg.max_minutes:
+            print(f"the run has trained {self.train_seconds / 60:.1f} min of its {cfg.max_minutes} min budget: done")
             return self.progress()
         if cfg.max_steps is not None and self.step >= cfg.max_steps:
             print(f"the run has taken {self.step} of its max_steps = {cfg.max_steps} steps: done")
@@ -558,6 +557,9 @@ class Trainer:
         by_minutes = cfg.max_steps is None and cfg.max_minutes is not None
         lr, done, stopped = self.lr_at(self.step, self.train_seconds), False, False
         while self.epoch < cfg.epochs and not done and not stopped:
+            # the budget's clock runs from here to the epoch's last step: its end (validation, evaluation,
+            # checkpoint) is not counted
+            t_start, seconds_before = self.clock(), self.train_seconds
             # the epoch's batches depend on the seed and the epoch only, so a resumed epoch skips the ones done
             loader = self._loader()
             self.policy.train()
@@ -614,8 +616,6 @@ class Trainer:
             if main:
                 self._end_of_epoch(record, finished, done, stopped)
             distributed.barrier()  # the others wait for rank 0's evaluation and checkpoint
-            # the budget counts the training steps: the epoch's end (validation, evaluation, checkpoint) is not in it
-            t_start, seconds_before = self.clock(), self.train_seconds
         bar.close()
         if main:
             self.tensorboard.close()
