@@ -1,6 +1,6 @@
 """The default end-to-end job: collect demos on a twin task -> train -> evaluate -> a short markdown report.
 
-    e3flow job [--task stack_blocks] [--demos 50] [--noise-pos M --noise-rot-deg DEG] [--train-minutes 36]
+    e3flow job [--task stack_blocks] [--demos 50] [--noise-pos M --noise-rot-deg DEG] [--train-minutes 34]
                [--episodes 20] [--out runs/default_job]
 
 Every stage resumes: the demo file is reused when complete, training continues from its last checkpoint.
