@@ -179,6 +179,7 @@ def _job_arguments(p: argparse.ArgumentParser) -> None:
     # README "Learning"), though its DART demos take longer to collect (50 in 11.9-18.3 min against 7.6). 36 min of
     # training: 13/20 in 57 min on 2026-12-24; 42 made 15/20 but 65 min on a day this machine ran 1.5x slow. Those
     # minutes counted its 5 epoch ends (~2 min of validation); the budget counts steps alone now, so 34
+    # (16/20 in 52 min on a fresh clone on 2026-12-24, a host twice as fast: 4,847 steps)
     p.add_argument("--task", default="stack_blocks", choices=sorted(DEMO_NOISE))
     p.add_argument("--demos", type=int, default=50)
     add_noise_arguments(p)
