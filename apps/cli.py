@@ -175,11 +175,8 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _job_arguments(p: argparse.ArgumentParser) -> None:
-    # StackBlocks: at equal steps its policy succeeds more often than StoringToys' (the job: 9/20 against 6/20,
-    # README "Learning"), though its DART demos take longer to collect (50 in 11.9-18.3 min against 7.6). 36 min of
-    # training: 13/20 in 57 min on 2026-12-24; 42 made 15/20 but 65 min on a day this machine ran 1.5x slow. Those
-    # minutes counted its 5 epoch ends (~2 min of validation); the budget counts steps alone now, so 34
-    # (16/20 in 52 min on a fresh clone on 2026-12-24, a host twice as fast: 4,847 steps)
+    # StackBlocks: at equal steps its policy succeeds more often than StoringToys' (README "Learning"). 34 minutes
+    # of training steps keep the whole job, collection included, inside its hour (docs/results.md).
     p.add_argument("--task", default="stack_blocks", choices=sorted(DEMO_NOISE))
     p.add_argument("--demos", type=int, default=50)
     add_noise_arguments(p)
