@@ -175,7 +175,7 @@ def _eval(args: argparse.Namespace) -> int:
 
 
 def _job_arguments(p: argparse.ArgumentParser) -> None:
-    # StackBlocks: at equal steps its policy succeeds more often than StoringToys' (README "Learning"). 34 minutes
+    # StackBlocks: at equal steps its policy succeeds more often than StoringToys' (docs/results.md). 34 minutes
     # of training steps keep the whole job, collection included, inside its hour (docs/results.md).
     p.add_argument("--task", default="stack_blocks", choices=sorted(DEMO_NOISE))
     p.add_argument("--demos", type=int, default=50)
