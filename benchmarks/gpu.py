@@ -5,7 +5,7 @@ RF-10 / RF-1 at batch 1, on one device. Runs wherever torch does; on a GPU machi
     .venv/bin/python benchmarks/gpu.py --device cpu --presets cpu --batches 2 --steps 1 --precisions fp32  # smoke here
 
 Each training figure is forward + backward + AdamW on one synthetic batch like DemoDataset's (benchmarks/training.py:
-76-px wrist crops, the first encoder level's graph precomputed), the mean over ``--steps`` after ``--warmup``
+76-px wrist crops, the encoder levels' graphs precomputed), the mean over ``--steps`` after ``--warmup``
 steps, with the device synchronised around the timed loop. The latency is predict_action's wall time (the
 observation encoded once, then the Euler steps), median of ``--repeats`` after a warm-up call. The goal for an
 RF-10 chunk on a GPU is <= 50 ms (the paper: 0.51 s on an H20). Prints a markdown table; ``--out`` also writes it as

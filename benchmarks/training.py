@@ -5,7 +5,7 @@ commit) on the same batch and weights.
     .venv/bin/python benchmarks/training.py [--steps 3] [--presets cpu paper] [--baseline /tmp/oldmain]
     .venv/bin/python benchmarks/training.py --processes 2     # also: the batch split over 2 processes (DDP, gloo)
 
-This checkout runs with the first encoder level's graph precomputed, as DemoDataset supplies it ("point_graph");
+This checkout runs with the encoder levels' graphs precomputed, as DemoDataset supplies it ("point_graph");
 the baseline runs its own code in a subprocess (PYTHONPATH=BASELINE) on the same batch and weights, and the
 loss and every gradient of one step are compared (same noise; wrist images at the 76-px training crop). The two
 run one after the other: run it on an otherwise idle machine. ``--processes N`` adds, per preset, the same global
@@ -26,7 +26,8 @@ from pathlib import Path
 
 import torch
 
-#: NetworkConfig overrides that make this checkout's network the baseline's (2026-12-15 main, 82f2f72): its U-Net
+#: NetworkConfig overrides both checkouts run with, so that they compute the same function: the network of the
+#: issue's baseline (2026-12-15 main, 82f2f72; a checkout without a field already is its value): its U-Net
 #: normalised each time step alone (the default is now statistics over the sequence: same parameters, same cost),
 #: it had no robot-base input (since 2026-12-20) and its cpu preset no landmarks (8 since 2026-12-21)
 SAME_NETWORK = {"unet_norm": "step", "landmarks": 0, "base_position": False}
@@ -52,8 +53,10 @@ def make_policy(preset: str, network: dict | None = None):
     from e3flow import E3FlowConfig, E3FlowPolicy
     from e3flow.model.network import NetworkConfig
 
+    # an override of a field the checkout predates is what that checkout's network already is (SAME_NETWORK)
+    network = {k: v for k, v in (network or {}).items() if k in NetworkConfig.__dataclass_fields__}
     torch.manual_seed(0)
-    return E3FlowPolicy(E3FlowConfig(network=NetworkConfig.preset(preset, **(network or {})))).train()
+    return E3FlowPolicy(E3FlowConfig(network=NetworkConfig.preset(preset, **network))).train()
 
 
 def measure(preset: str, B: int, steps: int, state_in: str | None, grads_out: str | None,
@@ -122,12 +125,17 @@ def _supports_graph(policy) -> bool:
 
 
 def _graph(policy, data) -> torch.Tensor:
-    """The dataset's per-frame graph (DemoDataset point_graph) of every cloud of the batch."""
-    from e3flow.model.point_encoder import first_level_graph
+    """The dataset's per-frame graph (DemoDataset point_graph) of every cloud of the batch: every level's, or
+    only the first level's for a --baseline checkout from before 2026-12-25 (which has first_level_graph)."""
+    from e3flow.model import point_encoder
 
     cfg = policy.network.cfg
     pos = data["point_cloud"][..., :3] - data["robot0_eef_pos"][:, -1:, None]
-    return first_level_graph(pos.flatten(0, 1), cfg.encoder_points[0], cfg.knn_k).unflatten(0, pos.shape[:2])
+    if hasattr(point_encoder, "point_graph"):
+        graph = point_encoder.point_graph(pos.flatten(0, 1), cfg.encoder_points, cfg.knn_k)
+    else:
+        graph = point_encoder.first_level_graph(pos.flatten(0, 1), cfg.encoder_points[0], cfg.knn_k)
+    return graph.unflatten(0, pos.shape[:2])
 
 
 def compare(preset: str, B: int, steps: int, baseline: Path) -> None:
@@ -138,7 +146,7 @@ def compare(preset: str, B: int, steps: int, baseline: Path) -> None:
         new = measure(preset, B, steps, state, new_g, SAME_NETWORK)
         env = {**os.environ, "PYTHONPATH": str(baseline)}
         code = (f"import sys, json; sys.path.insert(0, {str(Path(__file__).parent)!r}); import training; "
-                f"print(json.dumps(training.measure({preset!r}, {B}, {steps}, {state!r}, {old_g!r})))")
+                f"print(json.dumps(training.measure({preset!r}, {B}, {steps}, {state!r}, {old_g!r}, {SAME_NETWORK!r})))")
         out = subprocess.run([sys.executable, "-c", code], env=env, cwd=str(baseline), check=True,
                              capture_output=True, text=True).stdout
         old = json.loads(out.strip().splitlines()[-1])

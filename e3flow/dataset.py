@@ -16,7 +16,7 @@ stay under a quarter of the available RAM (MemAvailable of /proc/meminfo); else 
 opened once in each process that reads (a DataLoader worker opens its own, never a handle inherited over fork).
 
 Point graphs (``point_graph``, a function of centred positions (B, N, 3) -> (B, G) integers, e.g. the encoder's
-``first_level_graph``): computed once per frame at loading, for each of the To centres a frame is seen from (the
+``point_graph``, every level's samples and neighbours): computed once per frame at loading, for each of the To centres a frame is seen from (the
 gripper of that frame or of a later one in the window), and returned as "point_graph" (To, G). They depend only on
 distances to the gripper, which the augmentation (a rigid rotation of the whole scene) keeps, so they hold for the
 augmented cloud too.

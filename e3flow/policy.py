@@ -273,7 +273,7 @@ class E3FlowPolicy(nn.Module):
     # ---- training ----------------------------------------------------------------------------------------
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """batch = obs (B, To, *) + "action" (B, horizon, 10), optionally "noise" (B, horizon, 10), "noise_times"
-        (B, 3) and "point_graph" (B, To, G), the first encoder level's graph (DemoDataset) -> (loss, info)."""
+        (B, 3) and "point_graph" (B, To, G), every encoder level's graph (DemoDataset) -> (loss, info)."""
         if "action" not in batch:
             raise KeyError("batch is missing 'action'")
         if batch["action"].shape[1:] != (self.config.horizon, ACTION_DIM):

@@ -44,7 +44,7 @@ from e3flow.errors import DictConfig, UserError
 from e3flow.files import atomic_write
 from e3flow.model.fusion import FUSION_MODES
 from e3flow.model.network import ARCHITECTURES, PRESETS
-from e3flow.model.point_encoder import first_level_graph
+from e3flow.model.point_encoder import point_graph
 from e3flow.policy import E3FlowPolicy
 from e3flow.stop_requests import StopRequests, TrainingInterrupted
 
@@ -367,9 +367,9 @@ class Trainer:
         self.windows = dict(horizon=policy_cfg.horizon, n_obs_steps=policy_cfg.n_obs_steps)  # the datasets' windows
         # the datasets load and serve the head camera's image only for a policy that reads it (DP)
         self.reads_head_image = policy_cfg.network.architecture == "dp" and policy_cfg.network.head_image
-        # the first encoder level's graph, once per frame at loading instead of in every step (DemoDataset); E3Flow's
+        # every encoder level's graph, once per frame at loading instead of in every step (DemoDataset); E3Flow's
         # point encoder alone reads it
-        graph = (functools.partial(first_level_graph, m=policy_cfg.network.encoder_points[0], k=policy_cfg.network.knn_k)
+        graph = (functools.partial(point_graph, points=policy_cfg.network.encoder_points, k=policy_cfg.network.knn_k)
                  if cfg.architecture == "e3flow" else None)
         self.train_set = DemoDataset(cfg.data, **self.windows, n_demos=cfg.n_demos, seed=cfg.seed, split="train",
                                      augment=cfg.augment, in_memory=cfg.in_memory, sample_noise=True, point_graph=graph,

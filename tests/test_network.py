@@ -16,8 +16,10 @@ from e3flow.model.irreps import (
     EquivariantFFN,
     EquivariantLayerNorm,
     GateActivation,
+    degree_indicator,
     edge_frame_rotation,
     m_major_order,
+    spherical_harmonics,
     wigner_matrix,
 )
 from e3flow.model.network import E3FlowNetwork, NetworkConfig
@@ -26,8 +28,8 @@ from e3flow.model.point_encoder import (
     PointCloudEncoder,
     SO2Linear,
     farthest_point_sampling,
-    first_level_graph,
     knn,
+    point_graph,
 )
 from e3flow.model.proprio import action_to_irreps, irreps_to_action, proprio_to_irreps
 from e3flow.model.unet import UNET_NORMS, EFiLM, SphericalTemporalUNet
@@ -35,6 +37,7 @@ from e3flow.model.unet import UNET_NORMS, EFiLM, SphericalTemporalUNet
 LMAX = 2
 IRREPS = o3.Irreps("0e + 1o + 2e")  # one channel of degrees 0, 1, 2 in e3nn's basis and layout
 TOL = 1e-9
+POINTS = (64, 32, 16, 8, 4)  # the small test encoder's levels
 
 
 @pytest.fixture(autouse=True)
@@ -81,6 +84,10 @@ def test_basis_is_e3nns_and_wigner_matrix_matches():
     Re = edge_frame_rotation(vec)
     assert torch.allclose(Re @ torch.tensor([0.0, 1.0, 0.0]), vec / vec.norm(dim=-1, keepdim=True))
     assert torch.allclose(Re.transpose(-1, -2) @ Re, torch.eye(3).expand(100, 3, 3)) and (torch.det(Re) > 0).all()
+    # the m = 0 columns of an edge frame's Wigner matrix are the spherical harmonics of the edge's direction
+    m0 = [l * l + l for l in range(3)]
+    harmonics = spherical_harmonics(vec, 2)[..., None] * degree_indicator(2, vec.dtype, "cpu")  # degree l in column l
+    assert rel_err(wigner_matrix(Re, 2)[..., m0], harmonics) < TOL
 
 
 @pytest.mark.parametrize("make", [
@@ -142,21 +149,28 @@ def test_scalar_edge_attention_is_the_general_one_on_scalar_inputs(c_dst):
         assert (a - b).abs().max() < 1e-9 * max(1.0, a.abs().max().item())
 
 
-def test_precomputed_first_level_graph_gives_the_same_features_and_survives_rotation():
+def test_precomputed_point_graph_gives_the_same_features_and_survives_rotation():
     enc = small_encoder()
     cloud, center = torch.randn(3, 90, 6), torch.randn(3, 3) * 0.2
-    graph = first_level_graph(cloud[..., :3] - center[:, None], 64, 8)
-    assert graph.shape == (3, enc.graph_size(90))
+    graph = point_graph(cloud[..., :3] - center[:, None], POINTS, 8)
+    # per level its samples and 8 neighbours each; the last level's 4 samples have only 7 other nodes
+    assert graph.shape == (3, enc.graph_size(90)) == (3, (64 + 32 + 16 + 8) * (1 + 8) + 4 * (1 + 7))
     assert rel_err(enc(cloud, center, graph), enc(cloud, center)) == 0.0
+    # every level's part is read: the first level's own graph with the deeper levels' of another cloud differs
+    other = point_graph(torch.randn(3, 90, 3), POINTS, 8)
+    first = 64 * 9
+    mixed = torch.cat([graph[:, :first], other[:, first:]], dim=1)
+    assert rel_err(enc(cloud, center, mixed), enc(cloud, center)) > 1e-3
     # the graph depends only on distances to the centre: the same indices after a rotation about it
     R = o3.rand_matrix()
-    assert torch.equal(first_level_graph((cloud[..., :3] - center[:, None]) @ R.T, 64, 8), graph)
+    assert torch.equal(point_graph((cloud[..., :3] - center[:, None]) @ R.T, POINTS, 8), graph)
     with pytest.raises(ValueError, match="point_graph must be"):
         enc(cloud, center, graph[:, :-1])
 
 
+
 def small_encoder(**kw):
-    return randomise(PointCloudEncoder(LMAX, (4, 8, 8, 8, 8), (64, 32, 16, 8, 4), 8, k=8, radial_basis=16, **kw))
+    return randomise(PointCloudEncoder(LMAX, (4, 8, 8, 8, 8), POINTS, 8, k=8, radial_basis=16, **kw))
 
 
 def rotate_cloud(cloud, center, R):

@@ -84,16 +84,16 @@ def test_augmentation_turns_the_scene_about_the_robot_base(tmp_path):
 def test_point_graphs_are_each_frames_graph_seen_from_the_windows_gripper_and_crops_keep_the_pixels(tmp_path):
     import functools
 
-    from e3flow.model.point_encoder import first_level_graph
+    from e3flow.model.point_encoder import point_graph
 
-    graph = functools.partial(first_level_graph, m=64, k=8)
+    graph = functools.partial(point_graph, points=(64, 32), k=8)
     ds = DemoDataset(make_file(tmp_path / "d.hdf5"), augment=True, point_graph=graph)
     plain = DemoDataset(tmp_path / "d.hdf5")
     for i in (0, 7, len(ds) - 1):  # the padded first window, one inside, the last
         s, p = ds[i], plain[i]
         centre = p["robot0_eef_pos"][-1]
         want = graph(p["point_cloud"][..., :3] - centre)
-        assert s["point_graph"].shape == (2, 64 * 9) and torch.equal(s["point_graph"].long(), want)
+        assert s["point_graph"].shape == (2, (64 + 32) * 9) and torch.equal(s["point_graph"].long(), want)
         # a random 76 x 76 window of the frame's own pixels, not a resized frame
         img, full = s["robot0_eye_in_hand_image"], p["robot0_eye_in_hand_image"]
         assert img.shape == (2, 3, 76, 76)

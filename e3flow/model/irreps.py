@@ -83,13 +83,12 @@ def _wigner_map(lmax: int, dtype, device) -> torch.Tensor:
     return _cached(("map", lmax, dtype, device), build)
 
 
-def wigner_matrix(R: torch.Tensor, lmax: int, columns: list[int] | None = None) -> torch.Tensor:
+def wigner_matrix(R: torch.Tensor, lmax: int) -> torch.Tensor:
     """Block-diagonal Wigner-D (..., n, n), n = (lmax+1)^2, of rotations R (..., 3, 3): exactly e3nn's matrices.
 
     Closed form, no matrix exponentials: D_1 = R in e3nn's basis and D_2 = Q^T (R x R) Q with Q the
     Clebsch-Gordan isometry, both read off [1, R, R x R] by one small matmul. A full matrix (zeros included)
     makes every rotation of features a single batched matmul, 2.5-4x faster on CPU than one per degree.
-    ``columns`` computes only those columns: (..., n, len(columns)).
     """
     if lmax > 2:
         raise NotImplementedError("closed-form Wigner matrices are implemented up to lmax = 2")
@@ -97,11 +96,21 @@ def wigner_matrix(R: torch.Tensor, lmax: int, columns: list[int] | None = None) 
     flat = R.flatten(-2)
     feats = torch.cat([R.new_ones(*lead, 1), flat, (flat.unsqueeze(-1) * flat.unsqueeze(-2)).flatten(-2)], dim=-1)
     n = num_coefficients(lmax)
-    wmap = _wigner_map(lmax, R.dtype, R.device)
-    if columns is not None:
-        wmap = _cached(("map", lmax, R.dtype, R.device, tuple(columns)),
-                       lambda: wmap.unflatten(-1, (n, n))[..., columns].flatten(-2).contiguous())
-    return (feats @ wmap).unflatten(-1, (n, -1))
+    return (feats @ _wigner_map(lmax, R.dtype, R.device)).unflatten(-1, (n, n))
+
+
+def spherical_harmonics(vec: torch.Tensor, lmax: int) -> torch.Tensor:
+    """e3nn's real spherical harmonics of the directions of nonzero vec (..., 3) -> (..., (lmax+1)^2), each degree
+    of unit norm. They are the m = 0 columns of the Wigner matrix of any rotation that takes +y onto the direction
+    (such as edge_frame_rotation): D(R) Y(e_y) = Y(R e_y), and Y_l(e_y) is the unit vector of (l, m = 0)."""
+    return _cached(("harmonics", lmax), lambda: o3.SphericalHarmonics(list(range(lmax + 1)), True, "norm"))(vec)
+
+
+def degree_indicator(lmax: int, dtype, device) -> torch.Tensor:
+    """(n, lmax + 1) 0/1 matrix: row i has its one at the degree of l-major coefficient i."""
+    return _cached(("degrees", lmax, dtype, device), lambda: torch.tensor(
+        [[float(math.isqrt(i) == l) for l in range(lmax + 1)] for i in range(num_coefficients(lmax))],
+        dtype=dtype, device=device))
 
 
 def m_major_order(lmax: int) -> list[int]:
@@ -142,8 +151,7 @@ def _order_maps(lmax: int, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
     """For the l >= 1 coefficients: indicator (lmax, n-1) of their degree, and their degree - 1 as indices."""
     def build():
         degree = torch.tensor([l for l in range(1, lmax + 1) for _ in range(2 * l + 1)], device=device)
-        indicator = (degree == torch.arange(1, lmax + 1, device=device).unsqueeze(-1)).to(dtype)
-        return indicator, degree - 1
+        return degree_indicator(lmax, dtype, device)[1:, 1:].T.contiguous(), degree - 1
 
     return _cached(("orders", lmax, dtype, device), build)
 

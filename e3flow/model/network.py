@@ -204,7 +204,7 @@ class E3FlowNetwork(nn.Module):
         """Observation -> global irreps condition (B, n, n_obs_steps * (visual_dim + landmarks + wrist_vectors + 4 or
         5)). See the module docstring.
 
-        point_graph (B, To, G) or None: the first encoder level's graph of each cloud (PointCloudEncoder.forward).
+        point_graph (B, To, G) or None: every encoder level's graph of each cloud (PointCloudEncoder.forward).
         base_pos (B, 3): the robot base's position, required with ``base_position`` (ignored without).
         ``extra``: inputs other networks read (DP's head_image), ignored here.
         """

@@ -10,6 +10,7 @@ rotate back. Everything is plain torch (no torch_cluster / torch_scatter) and de
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
@@ -18,10 +19,12 @@ from e3flow.model.irreps import (
     DegreeLinear,
     EquivariantFFN,
     EquivariantLayerNorm,
+    degree_indicator,
     degree_of_coefficients,
     edge_frame_rotation,
     m_major_order,
     num_coefficients,
+    spherical_harmonics,
     sum_orders,
     wigner_matrix,
 )
@@ -63,22 +66,37 @@ def knn(query: torch.Tensor, pos: torch.Tensor, k: int, exclude_self: torch.Tens
 def sample_and_group(pos: torch.Tensor, m: int, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """One level's graph on pos (B, N, 3): m farthest-point samples (B, m) and their k nearest other points
     (B, m, k'), k' = min(k, N - 1). Both depend only on the distances between the points and to the origin, so
-    they are the same after a rotation about the origin (the gripper): the dataset computes the first level's
-    once per frame (:func:`first_level_graph`) instead of in every training step."""
+    they are the same after a rotation about the origin (the gripper): the dataset computes every level's once
+    per frame (:func:`point_graph`) instead of in every training step."""
     sel = farthest_point_sampling(pos, m)
     return sel, knn(gather_points(pos, sel), pos, k, exclude_self=sel)
 
 
-def first_level_graph(pos: torch.Tensor, m: int, k: int) -> torch.Tensor:
-    """:func:`sample_and_group` packed into one integer tensor (B, m * (1 + k')): samples, then neighbours."""
-    sel, nbr = sample_and_group(pos, m, k)
-    return torch.cat([sel, nbr.flatten(1)], dim=1)
+def point_graph(pos: torch.Tensor, points: Sequence[int], k: int) -> torch.Tensor:
+    """Every level's :func:`sample_and_group` of centred positions pos (B, N, 3), packed into one integer tensor
+    (B, G): per level its samples, then their neighbours (:func:`graph_layout`); a level's indices name the nodes
+    of the level before it (the cloud's points for the first). ``points``: the levels' sizes, ``k``: neighbours."""
+    parts = []
+    for m in points:
+        sel, nbr = sample_and_group(pos, m, k)
+        parts += [sel, nbr.flatten(1)]
+        pos = gather_points(pos, sel)
+    return torch.cat(parts, dim=1)
 
 
-def unpack_graph(graph: torch.Tensor, m: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inverse of :func:`first_level_graph`: (B, m * (1 + k)) -> sel (B, m), nbr (B, m, k), as int64."""
-    graph = graph.long()
-    return graph[:, :m], graph[:, m:].unflatten(1, (m, -1))
+def graph_layout(num_points: int, points: Sequence[int], k: int) -> list[tuple[int, int]]:
+    """(samples m, neighbours k') of each level of :func:`point_graph` for clouds of num_points points."""
+    layout = []
+    for m in points:
+        layout.append((min(m, num_points), min(k, num_points - 1)))
+        num_points = layout[-1][0]
+    return layout
+
+
+def unpack_graph(graph: torch.Tensor, layout: list[tuple[int, int]]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Inverse of :func:`point_graph`: (B, G) -> per level sel (B, m), nbr (B, m, k'), as int64."""
+    parts = graph.long().split([m * (1 + k) for m, k in layout], dim=1)
+    return [(part[:, :m], part[:, m:].unflatten(1, (m, k))) for part, (m, k) in zip(parts, layout)]
 
 
 def gather_points(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -203,9 +221,9 @@ class EdgeAttention(nn.Module):
         attn = torch.softmax(logits, dim=2) * valid.unsqueeze(-1)
         gate = torch.sigmoid(torch.cat([h0[..., :1, :], gates.unflatten(-1, (self.lmax, self.hidden))], dim=-2))
         h0 = h0 * (gate.unflatten(-1, (self.heads, -1)) * attn[..., None, :, None]).flatten(-2)  # (B, M, k, n0, hidden)
-        m0_columns = [l * l + l for l in range(n0)]  # l-major index of (l, m = 0)
-        Y = wigner_matrix(edge_frame_rotation(safe_vec), self.lmax, columns=m0_columns)  # (B, M, k, n, n0)
-        n = Y.shape[-2]
+        # the m = 0 columns of each edge's Wigner matrix: its direction's spherical harmonics, degree l in column l
+        Y = spherical_harmonics(safe_vec, self.lmax).unsqueeze(-1) * degree_indicator(self.lmax, vec.dtype, vec.device)
+        n = Y.shape[-2]  # Y: (B, M, k, n, n0)
         return Y.permute(0, 1, 3, 2, 4).reshape(B, M, n, k * n0) @ h0.reshape(B, M, k * n0, self.hidden)
 
 
@@ -300,18 +318,20 @@ class PointCloudEncoder(nn.Module):
         )
         self.pool = GraphAttentionLevel(lmax, channels[-1], out_channels, None, k, heads, radial_basis, 4 * cutoff)
 
+    def graph_layout(self, num_points: int) -> list[tuple[int, int]]:
+        """:func:`graph_layout` of this encoder's levels for clouds of num_points points."""
+        return graph_layout(num_points, [level.num_points for level in self.levels], self.levels[0].k)
+
     def graph_size(self, num_points: int) -> int:
-        """Columns of :func:`first_level_graph` for clouds of num_points points."""
-        first = self.levels[0]
-        m = min(first.num_points, num_points)
-        return m * (1 + min(first.k, num_points - 1))
+        """Columns of :func:`point_graph` for clouds of num_points points."""
+        return sum(m * (1 + k) for m, k in self.graph_layout(num_points))
 
     def forward(self, cloud: torch.Tensor, center: torch.Tensor, graph: torch.Tensor | None = None) -> torch.Tensor:
         """cloud (B, N, 3 or 6): xyz (+ rgb), center (B, 3): the gripper -> (B, (lmax+1)^2, out_channels + landmarks):
         the pooled feature, then the :class:`Landmarks` (none by default).
 
-        ``graph`` (B, graph_size(N)): the first level's :func:`first_level_graph` of the centred positions, when
-        the data has it (DemoDataset); computed here otherwise.
+        ``graph`` (B, graph_size(N)): every level's graph, :func:`point_graph` of the centred positions, when the
+        data has it (DemoDataset); computed level by level here otherwise.
         """
         if cloud.shape[-1] not in (3, 6):
             raise ValueError(f"point cloud must have 3 (xyz) or 6 (xyz+rgb) columns, got shape {tuple(cloud.shape)}")
@@ -320,14 +340,15 @@ class PointCloudEncoder(nn.Module):
         scalar = self.colour(cloud[..., 3:]) if cloud.shape[-1] == 6 else self.no_colour.expand(B, N, -1)
         x = pos.new_zeros(B, N, num_coefficients(self.lmax), scalar.shape[-1])
         x[..., 0, :] = scalar
+        graphs = [None] * len(self.levels)
         if graph is not None:
             if graph.shape != (B, self.graph_size(N)):
                 raise ValueError(f"point_graph must be (B, {self.graph_size(N)}) for {N}-point clouds, got "
                                  f"{tuple(graph.shape)}")
-            graph = unpack_graph(graph, min(self.levels[0].num_points, N))
+            graphs = unpack_graph(graph, self.graph_layout(N))
         marks = None
-        for i, level in enumerate(self.levels):
-            x, pos = level(x, pos, graph if i == 0 else None)
+        for i, (level, level_graph) in enumerate(zip(self.levels, graphs)):
+            x, pos = level(x, pos, level_graph)
             if i == 0 and self.landmarks is not None:
                 marks = self.landmarks(x, pos)
         x, _ = self.pool(x, pos)
