@@ -147,9 +147,10 @@ def compare(preset: str, B: int, steps: int, baseline: Path) -> None:
         env = {**os.environ, "PYTHONPATH": str(baseline)}
         code = (f"import sys, json; sys.path.insert(0, {str(Path(__file__).parent)!r}); import training; "
                 f"print(json.dumps(training.measure({preset!r}, {B}, {steps}, {state!r}, {old_g!r}, {SAME_NETWORK!r})))")
-        out = subprocess.run([sys.executable, "-c", code], env=env, cwd=str(baseline), check=True,
-                             capture_output=True, text=True).stdout
-        old = json.loads(out.strip().splitlines()[-1])
+        run = subprocess.run([sys.executable, "-c", code], env=env, cwd=str(baseline), capture_output=True, text=True)
+        if run.returncode:
+            raise SystemExit(f"the baseline {baseline} failed on the {preset} preset:\n{run.stderr[-3000:]}")
+        old = json.loads(run.stdout.strip().splitlines()[-1])
         a, b = torch.load(new_g), torch.load(old_g)
         zero = lambda g, ref: torch.zeros_like(ref) if g is None else g
         pairs = [(zero(x, y if x is None else x), zero(y, x if y is None else y)) for x, y in zip(a["grads"], b["grads"])
