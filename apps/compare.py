@@ -47,7 +47,7 @@ from e3flow.errors import UserError
 from e3flow.files import atomic_write
 from e3flow.train import CHOICES, TrainConfig, Trainer
 from envs import TASK_ENVS
-from envs.evaluate import evaluate, wilson_interval
+from envs.evaluate import evaluate, mcnemar_exact_p, wilson_interval
 from envs.seeds import EVAL_SEED, VALID_SEED, check_disjoint
 
 
@@ -593,6 +593,64 @@ def rows_from(records: list[dict], tasks: dict[str, Task]) -> list[dict]:
     return sorted(rows, key=lambda r: (r["task"], r["tilt_deg"], -r["demos"], order[r["method"]]))
 
 
+PAIRED_REFERENCE = "e3flow"
+
+
+def paired_rows(records: list[dict]) -> list[dict]:
+    """E3Flow against each other method on the same episodes, per (task, demos, tilt): the episodes both scored,
+    paired by (training seed, episode seed) (seed s of every method trains on the same demo subset), counted as
+    both / only one / neither succeeded, and McNemar's exact p on the discordant pairs. Pairing removes the
+    scene-to-scene spread that the unpaired intervals carry."""
+    def outcomes(recs: list[dict]) -> dict[tuple[int, int], bool]:
+        pairs = {}
+        for r in recs:
+            summary = read_json(tilt_dir(Path(r["folder"]), r["tilt_deg"]) / "summary.json") or {}
+            pairs.update({(r["seed"], e["seed"]): bool(e["success"]) for e in summary.get("episodes_detail", [])})
+        return pairs
+
+    done: dict[tuple, list[dict]] = {}
+    for r in records:
+        if r["status"] == "done":
+            done.setdefault((r["task"], r["demos"], r["tilt_deg"], r["method"]), []).append(r)
+    rows = []
+    for (task, demos, tilt, method), recs in done.items():
+        reference = done.get((task, demos, tilt, PAIRED_REFERENCE))
+        if method == PAIRED_REFERENCE or not reference:
+            continue
+        a, b = outcomes(reference), outcomes(recs)
+        keys = a.keys() & b.keys()
+        if not keys:
+            continue
+        only_a, only_b = sum(a[k] and not b[k] for k in keys), sum(b[k] and not a[k] for k in keys)
+        both = sum(a[k] and b[k] for k in keys)
+        rows.append({"task": task, "demos": demos, "tilt_deg": tilt, "reference": PAIRED_REFERENCE, "method": method,
+                     "seeds": sorted({k[0] for k in keys}), "pairs": len(keys), "both": both,
+                     "only_reference": only_a, "only_method": only_b, "neither": len(keys) - both - only_a - only_b,
+                     "p_mcnemar": mcnemar_exact_p(only_a, only_b)})
+    order = {m: i for i, m in enumerate(METHODS)}
+    return sorted(rows, key=lambda r: (r["task"], r["tilt_deg"], -r["demos"], order[r["method"]]))
+
+
+def paired_table(paired: list[dict]) -> list[str]:
+    if not paired:
+        return []
+    ref = paired[0]["reference"]
+    return [f"## Paired on the same episodes: {ref} against each method", "",
+            f"Pairs: (training seed, episode seed) that both cells scored. McNemar's exact two-sided test on the pairs "
+            f"where only one succeeded; p < 0.05: a difference outside chance at 95% (the pooled intervals above "
+            f"ignore that both methods meet the same scenes).", "",
+            f"| task | demos | tilt | against | training seeds | pairs | both | only {ref} | only the other | neither "
+            f"| McNemar p |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+            *(f"| {r['task']} | {r['demos']} | {r['tilt_deg']:g} | {r['method']} | "
+              f"{','.join(map(str, r['seeds']))} | {r['pairs']} | {r['both']} | {r['only_reference']} | "
+              f"{r['only_method']} | {r['neither']} | {_p_value(r['p_mcnemar'])} |" for r in paired), ""]
+
+
+def _p_value(p: float) -> str:
+    return "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.0f}%"
 
@@ -615,7 +673,7 @@ def _success(row) -> str:
     return text + (f" ({row['status']})" if row["status"] != "done" else "")
 
 
-def render_table(spec: Spec, rows: list[dict]) -> str:
+def render_table(spec: Spec, rows: list[dict], paired: list[dict]) -> str:
     budget = (f"{spec.train_steps} optimizer steps" + (f" (or {spec.train_minutes:g} min, whichever first)"
                                                         if spec.train_minutes is not None else "")
               if spec.budget == "steps" else f"{spec.train_minutes:g} training minutes")
@@ -664,7 +722,7 @@ def render_table(spec: Spec, rows: list[dict]) -> str:
         view = view_table(rows, axis, fixed)
         if view:
             lines += [f"## {title} ({note})", "", *view, ""]
-    return "\n".join(lines)
+    return "\n".join(lines + paired_table(paired))
 
 
 def view_table(rows: list[dict], axis: str, fixed: str) -> list[str] | None:
@@ -699,6 +757,7 @@ def view_table(rows: list[dict], axis: str, fixed: str) -> list[str] | None:
 def write_results(spec: Spec, cells: list[Cell], data: dict[str, Path]) -> dict:
     records = cell_records(spec, cells, data)
     rows = rows_from(records, {t.name: t for t in spec.tasks})
+    paired = paired_rows(records)
     results = {"config": {"tasks": [t.name for t in spec.tasks], "methods": spec.methods, "demos": spec.demos,
                           "seeds": spec.seeds, "tilt_deg": spec.tilts, "budget": spec.budget,
                           "train_minutes": spec.train_minutes, "train_steps": spec.train_steps,
@@ -706,10 +765,10 @@ def write_results(spec: Spec, cells: list[Cell], data: dict[str, Path]) -> dict:
                           "first_eval_seed": EVAL_SEED, "max_eval_steps": spec.max_eval_steps, "preset": spec.preset,
                           "lr": spec.lr, "data": {k: str(v) for k, v in data.items()}},
                "methods": {m: {"overrides": METHODS[m].overrides, "label": METHODS[m].label} for m in METHODS},
-               "paper_reference": PAPER_REFERENCE, "rows": rows, "cells": records}
+               "paper_reference": PAPER_REFERENCE, "rows": rows, "paired": paired, "cells": records}
     spec.out.mkdir(parents=True, exist_ok=True)
     write_json(spec.out / "results.json", results)
-    atomic_write(spec.out / "table.md", lambda f: Path(f).write_text(render_table(spec, rows)))
+    atomic_write(spec.out / "table.md", lambda f: Path(f).write_text(render_table(spec, rows, paired)))
     return results
 
 

@@ -51,6 +51,15 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> list[float]:
     return [max(0.0, centre - half), min(1.0, centre + half)]
 
 
+def mcnemar_exact_p(only_a: int, only_b: int) -> float:
+    """McNemar's exact two-sided p-value for two policies scored on the same episodes: the binomial test at 1/2 of
+    the discordant pairs, ``only_a`` episodes where only a succeeded against ``only_b`` where only b did (the pairs
+    where both or neither succeeded say nothing about which is better); 1 with no discordant pair."""
+    n = only_a + only_b
+    tail = sum(math.comb(n, i) for i in range(min(only_a, only_b) + 1))
+    return min(1.0, 2 * tail / 2 ** n)
+
+
 def run_episodes(policy, env_id: str, seeds, limit: int, out_dir: Path | None = None, record_below: int = 0,
                  tilt_deg: float = 0.0, first_seed: int = 0,
                  release_settle_mm: float | None = None) -> tuple[list[dict], list[float]]:

@@ -151,12 +151,15 @@ def test_dp_on_a_file_without_the_head_image_is_skipped(tmp_path, storing_toys_f
     assert not (out / "runs" / "storing_toys" / "dp" / "1demos_seed0" / "trained.json").exists()
 
 
-def write_cell(out: Path, method: str, demos: int, seed: int, tilt: float, wins: int, n: int, ci, step=100):
+def write_cell(out: Path, method: str, demos: int, seed: int, tilt: float, wins: int, n: int, ci, step=100,
+               outcomes: list[bool] | None = None):
+    """A finished cell's files; its episodes succeed as ``outcomes`` says, or the first ``wins`` of them."""
     folder = out / "runs" / "stack_blocks" / method / f"{demos}demos_seed{seed}"
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "trained.json").write_text(json.dumps({"step": step, "epoch": 3, "train_seconds": 600.0,
                                                      "max_minutes": 10.0, "max_steps": None, "train_demos": demos}))
-    detail = [{"seed": EVAL_SEED + i, "success": i < wins} for i in range(n)]
+    outcomes = outcomes or [i < wins for i in range(n)]
+    detail = [{"seed": EVAL_SEED + i, "success": won} for i, won in enumerate(outcomes)]
     summary = {"episodes": n, "tilt_deg": tilt, "success_rate": wins / n, "success_ci95": ci,
                "latency_ms_per_chunk": 120.0, "stages": {"reached": n, "placed": wins}, "episodes_detail": detail,
                "compare": {"checkpoint_step": step, "max_eval_steps": None}}
@@ -192,6 +195,27 @@ def test_table_from_the_cell_files_seeds_views_and_failures(tmp_path):
     assert f"| stack_blocks | e3flow | 50% (11-89%) | 50% ({compare._interval(pooled)}) |" in table
     assert "MimicGen avg 79.0" in table and "placed 4" in table
     assert "real arm 95" in table and "real arm 85" in table
+
+
+def test_paired_table_pairs_the_same_training_seed_and_episode(tmp_path):
+    out = tmp_path / "cmp"
+    s = spec(out, tasks=compare.parse_tasks("stack_blocks"), methods=["e3flow", "sdp", "dp3", "dp"], demos=[25],
+             seeds=[0, 1], tilts=[0.0], train_minutes=10.0, train_steps=None, episodes=10)
+    write_cell(out, "e3flow", 25, 0, 0.0, 8, 10, [0.5, 0.9])  # episodes 0-7 succeed
+    write_cell(out, "e3flow", 25, 1, 0.0, 2, 10, [0.1, 0.5])  # episodes 0-1
+    write_cell(out, "dp3", 25, 0, 0.0, 1, 10, [0.0, 0.4], outcomes=[False] * 9 + [True])
+    write_cell(out, "sdp", 25, 1, 0.0, 2, 10, [0.1, 0.5], outcomes=[False, True, True] + [False] * 7)  # seed 0 pending
+    paired = {r["method"]: r for r in compare.write_results(s, compare.plan(s), {})["paired"]}
+    assert set(paired) == {"dp3", "sdp"}  # dp has no finished cell: no pairs
+    dp3 = paired["dp3"]
+    assert (dp3["seeds"], dp3["pairs"], dp3["both"], dp3["only_reference"], dp3["only_method"], dp3["neither"]) == \
+        ([0], 10, 0, 8, 1, 1)
+    assert dp3["p_mcnemar"] == compare.mcnemar_exact_p(8, 1) == 20 / 512
+    sdp = paired["sdp"]  # only seed 1 is paired: seed 0 of e3flow met no sdp cell
+    assert (sdp["seeds"], sdp["pairs"], sdp["both"], sdp["only_reference"], sdp["only_method"]) == ([1], 10, 1, 1, 1)
+    table = (out / "table.md").read_text()
+    assert "## Paired on the same episodes: e3flow against each method" in table
+    assert "| stack_blocks | 25 | 0 | dp3 | 0 | 10 | 0 | 8 | 1 | 1 | 0.039 |" in table
 
 
 def test_mimicgen_file_trains_without_collecting_and_reports_eval_skipped(tmp_path, monkeypatch):

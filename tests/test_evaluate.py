@@ -1,5 +1,5 @@
-"""envs/evaluate.py: per-episode diagnostics (IK failures, held steps, task stage), the Wilson interval, the
-worker processes (the same results as one process), and envs/seeds.py."""
+"""envs/evaluate.py: per-episode diagnostics (IK failures, held steps, task stage), the Wilson interval, McNemar's
+exact test, the worker processes (the same results as one process), and envs/seeds.py."""
 
 import json
 import math
@@ -10,9 +10,10 @@ import gymnasium as gym
 import pytest
 import torch
 from mani_skill.utils.structs.pose import Pose
+from scipy import stats  # e3nn's dependency
 
 from contract.rotations import quat_xyzw_to_matrix
-from envs.evaluate import EVAL_SEED, SETTLE_STEPS, GripperChanges, evaluate, wilson_interval
+from envs.evaluate import EVAL_SEED, SETTLE_STEPS, GripperChanges, evaluate, mcnemar_exact_p, wilson_interval
 from envs.seeds import COLLECT_SEED, VALID_SEED, check_disjoint
 from robots.piper import FINGER_OPEN, FINGER_SQUEEZE
 
@@ -54,6 +55,18 @@ def test_wilson_interval():
     assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
     assert 0.0 < wilson_interval(0, 10)[1] < 0.3  # no successes in 10 is no proof of a 0% policy
     assert wilson_interval(0, 0) == [0.0, 1.0]
+
+
+@pytest.mark.parametrize("only_a,only_b", [(43, 27), (1, 8), (8, 1), (0, 5), (30, 17), (250, 260)])
+def test_mcnemar_exact_p_is_scipys_two_sided_binomial_test(only_a, only_b):
+    expected = stats.binomtest(only_a, only_a + only_b, 0.5).pvalue
+    assert mcnemar_exact_p(only_a, only_b) == pytest.approx(expected, rel=1e-12)
+    assert mcnemar_exact_p(only_a, only_b) == mcnemar_exact_p(only_b, only_a)
+
+
+def test_mcnemar_exact_p_edges():
+    assert mcnemar_exact_p(0, 0) == 1.0 and mcnemar_exact_p(3, 3) == 1.0  # no evidence either way
+    assert mcnemar_exact_p(10, 0) == 2 / 2 ** 10  # ten of ten discordant pairs one way
 
 
 def test_seed_sets():
