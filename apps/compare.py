@@ -612,12 +612,12 @@ def paired_rows(records: list[dict]) -> list[dict]:
     for r in records:
         if r["status"] == "done":
             done.setdefault((r["task"], r["demos"], r["tilt_deg"], r["method"]), []).append(r)
+    scored = {key: outcomes(recs) for key, recs in done.items()}  # each summary read once, the reference's too
     rows = []
-    for (task, demos, tilt, method), recs in done.items():
-        reference = done.get((task, demos, tilt, PAIRED_REFERENCE))
-        if method == PAIRED_REFERENCE or not reference:
+    for (task, demos, tilt, method), b in scored.items():
+        a = scored.get((task, demos, tilt, PAIRED_REFERENCE))
+        if method == PAIRED_REFERENCE or a is None:
             continue
-        a, b = outcomes(reference), outcomes(recs)
         keys = a.keys() & b.keys()
         if not keys:
             continue
